@@ -1,0 +1,111 @@
+"""Input validation shared by every public wrapper.
+
+Every check raises `InputError` (a `ValueError`) whose message names the argument, what was expected
+and what was given, so a bad call never reaches a kernel (no segfault, no silent garbage).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .conventions import FLOAT_DTYPES
+
+
+class InputError(ValueError):
+    """A bad argument to a public function: the message names it, the expectation and the value."""
+
+
+def _shape_str(shape) -> str:
+    return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+
+
+def check_array(name: str, x, shape=None, dtype=None, kind=None, finite=None, allow_empty=True):
+    """Validate one array argument and return it as an ndarray (never copied when already valid).
+
+    Args:
+        name: the argument's name, used in the error message.
+        x: the value.
+        shape: expected shape, a tuple with None for free axes; or None for any shape.
+        dtype: expected dtype (or a tuple of allowed dtypes); None for any.
+        kind: numpy dtype kind(s) allowed, e.g. "f" (float), "iu" (integers), "b"; None for any.
+        finite: reject NaN / inf (default: True for float arrays).
+        allow_empty: accept zero-size arrays.
+    """
+    if not isinstance(x, np.ndarray):
+        raise InputError(f"{name}: expected a numpy array, got {type(x).__name__}")
+    if shape is not None:
+        if x.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, x.shape)):
+            raise InputError(f"{name}: expected shape {_shape_str(shape)}, got {tuple(x.shape)}")
+    if dtype is not None:
+        allowed = dtype if isinstance(dtype, tuple) else (dtype,)
+        allowed = tuple(np.dtype(d) for d in allowed)
+        if x.dtype not in allowed:
+            names = " or ".join(str(d) for d in allowed)
+            raise InputError(f"{name}: expected dtype {names}, got {x.dtype}")
+    if kind is not None and x.dtype.kind not in kind:
+        raise InputError(f"{name}: expected dtype kind {kind!r}, got {x.dtype}")
+    if not allow_empty and x.size == 0:
+        raise InputError(f"{name}: expected a non-empty array, got shape {tuple(x.shape)}")
+    if finite is None:
+        finite = x.dtype.kind == "f"
+    if finite and x.dtype.kind == "f" and x.size and not np.isfinite(x).all():
+        bad = np.argwhere(~np.isfinite(x))[0]
+        raise InputError(f"{name}: expected finite values, got {x[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+    return x
+
+
+def check_float(name: str, x, shape=None, dtype=None):
+    """A finite float32 / float64 array; `dtype` pins it to match another argument."""
+    x = check_array(name, x, shape=shape, dtype=FLOAT_DTYPES if dtype is None else dtype)
+    return x
+
+
+def check_index(name: str, x, shape=None, low=None, high=None):
+    """An integer array with every value in [low, high); returned as int64, C-contiguous."""
+    x = check_array(name, x, shape=shape, kind="iu")
+    if x.size:
+        lo, hi = x.min(), x.max()
+        if low is not None and lo < low:
+            raise InputError(f"{name}: expected values >= {low}, got {lo}")
+        if high is not None and hi >= high:
+            raise InputError(f"{name}: expected values < {high}, got {hi}")
+    return np.ascontiguousarray(x, dtype=np.int64)
+
+
+def check_scalar(name: str, value, low=None, high=None, integer=False, low_inclusive=True, high_inclusive=True):
+    """A finite real (or integer) scalar within [low, high] (bounds inclusive unless told)."""
+    if isinstance(value, (bool, np.bool_)) or not np.isscalar(value):
+        raise InputError(f"{name}: expected a {'integer' if integer else 'number'}, got {value!r}")
+    if integer:
+        if not float(value).is_integer():
+            raise InputError(f"{name}: expected an integer, got {value!r}")
+        value = int(value)
+    else:
+        value = float(value)
+        if not np.isfinite(value):
+            raise InputError(f"{name}: expected a finite number, got {value!r}")
+    if low is not None and (value < low or (value == low and not low_inclusive)):
+        raise InputError(f"{name}: expected {'>=' if low_inclusive else '>'} {low}, got {value!r}")
+    if high is not None and (value > high or (value == high and not high_inclusive)):
+        raise InputError(f"{name}: expected {'<=' if high_inclusive else '<'} {high}, got {value!r}")
+    return value
+
+
+def check_generator(name: str, rng):
+    """Randomness only through an explicit numpy Generator (never the global RNG)."""
+    if not isinstance(rng, np.random.Generator):
+        raise InputError(f"{name}: expected a numpy.random.Generator, got {type(rng).__name__}")
+    return rng
+
+
+def same_float_dtype(**arrays) -> np.dtype:
+    """The shared float dtype of the given arrays; InputError naming the first that differs."""
+    items = list(arrays.items())
+    first_name, first = items[0]
+    dt = first.dtype
+    if dt not in FLOAT_DTYPES:
+        raise InputError(f"{first_name}: expected dtype float32 or float64, got {dt}")
+    for name, a in items[1:]:
+        if a.dtype != dt:
+            raise InputError(f"{name}: expected dtype {dt} (the dtype of {first_name}), got {a.dtype}")
+    return dt

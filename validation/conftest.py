@@ -1,0 +1,1 @@
+"""Third-party cross-checks; see validation/_refs.py for the skip rule."""
