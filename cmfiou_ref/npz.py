@@ -37,7 +37,8 @@ def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
             if a.dtype.hasobject:
                 raise ValueError(f"npz key {key!r}: object arrays are not allowed (they need pickle)")
             entry = io.BytesIO()
-            np.lib.format.write_array(entry, np.ascontiguousarray(a), allow_pickle=False)
+            # np.require keeps 0-d arrays 0-d (np.ascontiguousarray would make them (1,))
+            np.lib.format.write_array(entry, np.require(a, requirements="C"), allow_pickle=False)
             info = zipfile.ZipInfo(key + ".npy", date_time=_FIXED_DATE)
             info.compress_type = zipfile.ZIP_STORED
             info.external_attr = 0o644 << 16
@@ -51,6 +52,10 @@ def atomic_write_bytes(path: str, data: bytes) -> None:
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
     try:
+        # mkstemp creates 0600; give the file the mode an ordinary open() would (0666 less the umask)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -222,3 +222,14 @@ def test_mismatched_frames_and_unknown_class():
         evaluate([FrameAnnos.empty()], [])
     with pytest.raises(ValueError, match="Bus"):
         evaluate([FrameAnnos.empty()], [FrameAnnos.empty()], ["Bus"])
+
+
+def test_van_detection_on_car_gt_is_a_miss_not_a_false_positive():
+    # A detection labelled Van is not considered when evaluating Car (neither TP nor FP): the Car GT it
+    # covers is a miss. 50 frames: 25 with a Car detection on the Car GT, 25 with a Van detection.
+    van_det = shifted(CAR, name="Van")
+    gts = [frame([CAR]) for _ in range(50)]
+    dts = [frame([CAR if i < 25 else van_det], scores=[0.9 - i / 100]) for i in range(50)]
+    res = evaluate(gts, dts, ["Car"])
+    # recall stops at 0.5 with precision 1: R40 positions 1..20 -> 20/40 = 50
+    assert res.ap[("Car", "3d", "standard", "moderate", "R40")] == pytest.approx(50.0)

@@ -11,4 +11,7 @@ Each op family puts its benchmarks in `cmfiou_ref/bench/<family>.py` (auto-disco
 
 A record is the dict of ARCHITECTURE.md: op, case, size, median_s, min_s, max_s, gflops,
 gemm_gflops, reference {name, median_s} or None, speedup_vs_reference, plus an optional `extra` dict.
+
+Third-party references (spconv, torch, open3d, shapely, scipy) are imported lazily inside the bench
+functions and are optional (reference None when absent); no other part of cmfiou_ref imports them.
 """
