@@ -3,18 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import importlib
-import pkgutil
 import sys
 
 
 def _command_modules():
     from . import commands
+    from ._discover import import_submodules
 
-    mods = []
-    for m in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        mods.append(importlib.import_module(f"{commands.__name__}.{m.name}"))
-    return sorted(mods, key=lambda m: m.NAME)
+    return sorted(import_submodules(commands), key=lambda m: m.NAME)
 
 
 def build_parser() -> argparse.ArgumentParser:

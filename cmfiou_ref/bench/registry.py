@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
 import time
 from dataclasses import dataclass
 from typing import Callable, Dict, List, Optional
 
 import numpy as np
+
+from .._discover import import_submodules
 
 _BENCHES: Dict[str, List[Callable]] = {}
 _DISCOVERED = False
@@ -40,9 +40,7 @@ def _discover():
         return
     from .. import bench as pkg
 
-    for mod in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
-        if mod.name != "registry":
-            importlib.import_module(f"{pkg.__name__}.{mod.name}")
+    import_submodules(pkg, skip=("registry",))
     _DISCOVERED = True
 
 

@@ -14,12 +14,12 @@ defaults for the case dtype (integer and bool arrays always compare exactly).
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
+
+from .._discover import import_submodules
 
 # (rtol, atol, reason) per case dtype. float64: room for a port that sums in another order;
 # float32: about 100 ulp relative.
@@ -92,8 +92,7 @@ def _discover():
         return
     from . import cases
 
-    for mod in sorted(pkgutil.iter_modules(cases.__path__), key=lambda m: m.name):
-        importlib.import_module(f"{cases.__name__}.{mod.name}")
+    import_submodules(cases)
     _DISCOVERED = True
 
 
