@@ -1,0 +1,45 @@
+"""`cmfiou-ref demo`: synthetic scene and a shared KITTI frame; writes its PNGs and a summary."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cmfiou_ref.cli import main
+from cmfiou_ref.data.kitti import read_image
+from tests._kitti_paths import kitti_samples_dir
+
+
+def test_demo_synthetic(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "depth completion vs truth" in out and "voxels" in out and "nearest-neighbour" in out
+    img = read_image(tmp_path / "image_points.png")
+    assert img.shape == (750, 1242, 3)
+    bev = read_image(tmp_path / "bev.png")
+    assert bev.shape == (704, 800, 3) and (bev == 255).all(axis=2).sum() > 1000  # white raw points
+    assert (bev[..., 1] == 255).sum() > (bev == 255).all(axis=2).sum()  # green box edges too
+    assert read_image(tmp_path / "depth.png").shape == (750, 1242, 3)
+
+
+@pytest.mark.skipif(kitti_samples_dir() is None, reason="KITTI sample frames (../shared/data/kitti_samples) not found")
+def test_demo_real_frame(tmp_path, capsys):
+    assert main(["demo", "--data", kitti_samples_dir(), "--frame", "000000", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "1 (Pedestrian)" in out and "no dense truth" in out
+    assert read_image(tmp_path / "depth.png").shape == (370, 1224, 3)
+
+
+def test_demo_bad_input_is_a_clear_error(tmp_path, capsys):
+    assert main(["demo", "--data", str(tmp_path), "--out", str(tmp_path)]) == 2
+    assert "--frame" in capsys.readouterr().err
+    assert main(["demo", "--data", str(tmp_path), "--frame", "000000", "--out", str(tmp_path)]) == 2
+    assert "000000" in capsys.readouterr().err
+
+
+def test_demo_console_entry(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "cmfiou_ref.cli", "demo", "--out", str(tmp_path), "--seed", "2"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert np.asarray(read_image(tmp_path / "bev.png")).size > 0
