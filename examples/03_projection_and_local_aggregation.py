@@ -28,6 +28,7 @@ import numpy as np
 from cmfiou_ref.ops.interp import bilinear_sample, gather_2d, scatter_mean_2d
 from cmfiou_ref.ops.local_agg import (TAPS_5X5_DILATE, bev_cells, local_aggregate, raster_neighbors,
                                       taps_dense)
+from cmfiou_ref.data import calib as data_calib
 from cmfiou_ref.ops.projection import fov_mask, lidar_to_img
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -35,14 +36,9 @@ DEFAULT_DATA = os.path.join(REPO, os.pardir, "shared", "data", "kitti_samples", 
 
 
 def read_calib(path):
-    """P2 (3, 4), R0_rect (3, 3), Tr_velo_to_cam (3, 4) from a KITTI calib file."""
-    rows = {}
-    with open(path) as f:
-        for line in f:
-            if ":" in line:
-                key, vals = line.split(":", 1)
-                rows[key.strip()] = np.array(vals.split(), dtype=np.float64)
-    return rows["P2"].reshape(3, 4), rows["R0_rect"].reshape(3, 3), rows["Tr_velo_to_cam"].reshape(3, 4)
+    """P2 (3, 4), R0_rect (3, 3), Tr_velo_to_cam (3, 4) of a KITTI calib file (data.calib parses it)."""
+    c = data_calib.read_calib(path)
+    return c.P2, c.R0, c.V2C
 
 
 def load_frame(data_dir, frame):

@@ -1,13 +1,16 @@
 """Depth completion and pseudo points, step by step (paper §III-A/B; upstream_spec.md §1).
 
-Run:  python examples/07_depth_completion_and_pseudo_points.py [KITTI_DIR FRAME_ID]
+Run:  python examples/07_depth_completion_and_pseudo_points.py [--data KITTI_DIR --frame ID] [--out DIR]
 
-Without arguments a synthetic scene is made (the true depth is known, so the completion error is
-measured); with a KITTI folder (holding training/) and a frame id, that frame is used.
+Without --data a synthetic scene is made (the true depth is known, so the completion error is
+measured); with a KITTI folder (holding training/) and a frame id, that frame is used. Writes
+07_depth.png (sparse LiDAR depth, completed depth and, for synthetic scenes, the true depth).
 """
 
-import sys
+import argparse
+import os
 
+import cv2
 import numpy as np
 
 from cmfiou_ref.conventions import POINT_CLOUD_RANGE, VOXEL_SIZE
@@ -18,10 +21,23 @@ from cmfiou_ref.data.synthetic import generate_frame
 from cmfiou_ref.ops.voxelize import voxelize
 
 
-def main(argv):
+def _colour_depth(depth, d_max=60.0):
+    """BGR picture of a depth map: near red, far blue, no depth black."""
+    d = np.clip(depth / d_max * 255, 0, 255).astype(np.uint8)
+    pic = cv2.applyColorMap(255 - d, cv2.COLORMAP_JET)
+    pic[depth <= 0] = 0
+    return pic
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=None, help="a KITTI folder holding training/ (default: a synthetic scene)")
+    ap.add_argument("--frame", default="000000")
+    ap.add_argument("--out", default="out", help="output folder for the PNG (default ./out)")
+    args = ap.parse_args(argv)
     truth = None
-    if len(argv) == 2:
-        root, fid = argv
+    if args.data:
+        root, fid = args.data, args.frame
         calib = read_calib(kitti.frame_path(root, "calib", fid))
         image = kitti.read_image(kitti.frame_path(root, "image_2", fid))
         scan = kitti.read_velodyne(kitti.frame_path(root, "velodyne", fid))
@@ -63,6 +79,15 @@ def main(argv):
         print(f"{name:6s}: {len(pts)} points in range -> {len(voxels)} voxels "
               f"(mean {num.mean():.2f} points per voxel)")
 
+    # 7. a picture: sparse input, completed depth (and the truth for synthetic scenes), stacked
+    rows = [_colour_depth(cv2.dilate(sparse, np.ones((3, 3), np.uint8))), _colour_depth(dense)]
+    if truth is not None:
+        rows.append(_colour_depth(truth))
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, "07_depth.png")
+    cv2.imwrite(path, np.concatenate(rows, axis=0))
+    print(f"wrote {path} (top: sparse LiDAR depth, then completed{', then true' if truth is not None else ''} depth)")
+
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

@@ -3,6 +3,8 @@ import os
 import numpy as np
 import pytest
 
+from cmfiou_ref.data.calib import read_calib
+
 from cmfiou_ref.ops.projection import fov_mask, lidar_to_img
 from cmfiou_ref.ops.voxelize import (_voxelize_naive, dynamic_voxelize, grid_size_xyz, mean_vfe,
                                      mean_vfe_backward, voxelize)
@@ -315,14 +317,8 @@ def test_mean_vfe_bad_input():
 
 
 def _read_calib(path):
-    """The few matrices needed here, parsed by hand (data.calib is another module's job)."""
-    mats = {}
-    with open(path) as f:
-        for line in f:
-            if ":" in line:
-                key, vals = line.split(":", 1)
-                mats[key.strip()] = np.array([float(t) for t in vals.split()])
-    return mats["P2"].reshape(3, 4), mats["R0_rect"].reshape(3, 3), mats["Tr_velo_to_cam"].reshape(3, 4)
+    c = read_calib(path)
+    return c.P2, c.R0, c.V2C
 
 
 def load_fov_frame(root, frame="000000"):
