@@ -1,0 +1,94 @@
+"""ops.losses against torch autograd (float64): values and gradients of every loss."""
+
+import math
+
+import numpy as np
+
+from cmfiou_ref.ops import losses as L
+from validation._refs import require
+
+
+def _t(torch, x):
+    return torch.tensor(x, dtype=torch.float64, requires_grad=True)
+
+
+def _cmp(ours, dours, ref, grad):
+    np.testing.assert_allclose(ours, ref.detach().numpy(), rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(dours, grad.numpy(), rtol=1e-11, atol=1e-13)
+
+
+def test_losses_match_torch():
+    torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
+    rng = np.random.default_rng(0)
+    n = 64
+    p, t = rng.normal(0, 1, (n, 7)), rng.normal(0, 1, (n, 7))
+    w, cw = rng.uniform(0, 1, n), rng.uniform(0.5, 2, 7)
+    dout = rng.normal(0, 1, (n, 7))
+    beta = 1 / 9
+    out, c = L.weighted_smooth_l1(p, t, w, beta, cw, sin_difference=True)
+    pt = _t(torch, p)
+    tt = torch.tensor(t)
+    p2 = torch.cat([pt[:, :6], torch.sin(pt[:, 6:]) * torch.cos(tt[:, 6:])], 1)
+    t2 = torch.cat([tt[:, :6], torch.cos(pt[:, 6:]) * torch.sin(tt[:, 6:])], 1)
+    d = (p2 - t2) * torch.tensor(cw)
+    ref = torch.where(d.abs() < beta, 0.5 * d ** 2 / beta, d.abs() - 0.5 * beta) * torch.tensor(w)[:, None]
+    (ref * torch.tensor(dout)).sum().backward()
+    _cmp(out, L.weighted_smooth_l1_backward(dout, c), ref, pt.grad)
+
+    x = rng.normal(0, 3, (n, 3))
+    tg = rng.uniform(0, 1, (n, 3))
+    out, c = L.sigmoid_focal_loss(x, tg, w)
+    xt = _t(torch, x)
+    tgt = torch.tensor(tg)
+    pr = torch.sigmoid(xt)
+    aw = tgt * 0.25 + (1 - tgt) * 0.75
+    ptt = tgt * (1 - pr) + (1 - tgt) * pr
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(xt, tgt, reduction="none")
+    ref = aw * ptt ** 2 * bce * torch.tensor(w)[:, None]
+    d3 = rng.normal(0, 1, (n, 3))
+    (ref * torch.tensor(d3)).sum().backward()
+    _cmp(out, L.sigmoid_focal_loss_backward(d3, c), ref, xt.grad)
+
+    out, c = L.bce_with_logits(x[:, 0], tg[:, 0], w)
+    xt = _t(torch, x[:, 0])
+    ref = torch.nn.functional.binary_cross_entropy_with_logits(xt, torch.tensor(tg[:, 0]), weight=torch.tensor(w), reduction="none")
+    ref.backward(torch.tensor(dout[:, 0]))
+    _cmp(out, L.bce_with_logits_backward(dout[:, 0], c), ref, xt.grad)
+
+    lab = rng.integers(0, 3, n)
+    out, c = L.softmax_cross_entropy(x, lab, w)
+    xt = _t(torch, x)
+    ref = torch.nn.functional.cross_entropy(xt, torch.tensor(lab), reduction="none") * torch.tensor(w)
+    ref.backward(torch.tensor(dout[:, 1]))
+    _cmp(out, L.softmax_cross_entropy_backward(dout[:, 1], c), ref, xt.grad)
+
+
+def _torch_corners(torch, b):
+    s = torch.tensor([[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1],
+                      [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]], dtype=torch.float64) * 0.5
+    loc = b[:, None, 3:6] * s[None]
+    c, sn = torch.cos(b[:, 6])[:, None], torch.sin(b[:, 6])[:, None]
+    x = c * loc[..., 0] - sn * loc[..., 1] + b[:, None, 0]
+    y = sn * loc[..., 0] + c * loc[..., 1] + b[:, None, 1]
+    z = loc[..., 2] + b[:, None, 2]
+    return torch.stack([x, y, z], -1)
+
+
+def test_corner_loss_matches_torch():
+    torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
+    rng = np.random.default_rng(1)
+    n = 50
+    g = np.column_stack([rng.uniform(-5, 5, (n, 3)), rng.uniform(0.5, 4, (n, 3)), rng.uniform(-3, 3, n)])
+    p = g + rng.normal(0, 0.5, (n, 7)) * np.array([1, 1, 1, 0.3, 0.3, 0.3, 1])
+    p[::3, 6] += math.pi  # some match the flipped gt
+    dout = rng.normal(0, 1, n)
+    out, c = L.corner_loss(p, g)
+    pt = _t(torch, p)
+    gt = torch.tensor(g)
+    gf = gt.clone()
+    gf[:, 6] += math.pi
+    pc = _torch_corners(torch, pt)
+    dist = torch.minimum((pc - _torch_corners(torch, gt)).norm(dim=2), (pc - _torch_corners(torch, gf)).norm(dim=2))
+    ref = torch.nn.functional.huber_loss(dist, torch.zeros_like(dist), delta=1.0, reduction="none").mean(1)
+    ref.backward(torch.tensor(dout))
+    _cmp(out, L.corner_loss_backward(dout, c), ref, pt.grad)
