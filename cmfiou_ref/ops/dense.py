@@ -1,0 +1,809 @@
+"""Dense layers: linear, 1x1 conv, Conv2d, ConvTranspose2d, zero padding, ReLU, dropout, pooling, concat.
+
+Math (torch semantics; every op has a hand-written backward):
+    linear:            out[..., o] = sum_i x[..., i] * weight[o, i] + bias[o]
+    conv1x1:           out[b, o, *s] = sum_i weight[o, i] * x[b, i, *s] + bias[o]
+    conv2d:            out[b, o, y, x] = bias[o] + sum_{i, ky, kx} weight[o, i, ky, kx]
+                                         * xin[b, i, y*sh - ph + ky*dh, x*sw - pw + kx*dw]   (0 outside)
+    conv_transpose2d:  out[b, o, y*sh - ph + ky*dh, x*sw - pw + kx*dw] += x[b, i, y, x] * weight[i, o, ky, kx]
+                       (+ bias[o]); the adjoint of conv2d with the same geometry
+    zero_pad2d:        out = x with (top, bottom, left, right) zero rows / columns added
+    relu:              out = max(x, 0)
+    dropout:           out = x * keep / (1 - p), keep ~ Bernoulli(1 - p) from a Generator (inverted dropout)
+    max_pool / mean_pool: max / mean over one axis
+    concat:            torch.cat along an axis; the backward splits dout into the pieces
+
+Mirrors torch.nn.Linear, Conv1d/Conv2d (kernel 1), Conv2d, ConvTranspose2d, ZeroPad2d, ReLU, Dropout,
+torch.max(dim) / torch.mean(dim) and torch.cat as upstream's BaseBEVBackbone, AnchorHeadSingle and RoI
+head MLPs use them. Weight layouts are torch's, so upstream state_dict tensors load as they are:
+linear (Co, Ci); conv1x1 (Co, Ci) or (Co, Ci, 1[, 1]); Conv2d (Co, Ci, kh, kw); ConvTranspose2d
+(Ci, Co, kh, kw).
+
+Shape letters: B batch, Ci/Co channels, H/W input height and width, Ho/Wo output, K = kh*kw*Ci (the
+patch length), S the pooled axis.
+
+Implementation: Conv2d copies the image to channels-last (H, W, Ci) and, tile by tile (a few output
+rows, TILE_ELEMENTS), gathers the patches into a (positions, K) block (`_im2row`, serial numba) that one
+BLAS GEMM multiplies by the (K, Co) weight matrix while the block is still in cache. The backward uses
+the same blocks: dweight += rows^T dout, d(rows) = dout weight, scattered back by `_row2im` (the
+adjoint, serial, fixed order). ConvTranspose2d is the adjoint: GEMM into patch rows, then `_row2im`;
+its backward gathers with `_im2row`. 1x1 stride-1 unpadded convolutions (both kinds) are `conv1x1`,
+one channels-first GEMM. `_conv_forward_naive` is the direct loop (both kinds) the tests compare
+with. The kernels are serial on purpose: with numpy's multi-threaded BLAS between them, a numba
+parallel region per tile made the two thread pools wait on each other (10x slower on 2 cores).
+
+Edge rules:
+    - Zero-size inputs (B = 0, channels 0, empty spatial axes) give zero-size outputs and gradients.
+      A conv whose output would have a non-positive size raises ValueError naming `x`.
+    - NaN / inf inputs raise ValueError naming the argument (every wrapper validates).
+    - relu: the derivative at exactly 0 is 0 (dx = dout where x > 0, else 0), as torch.
+    - max_pool: the gradient goes to the arg-max; on ties to the LOWEST index along the axis (torch's
+      CPU max(dim) also returns the first index). Pooling over an axis of size 0 raises ValueError.
+    - mean_pool over an axis of size 0 raises ValueError (torch gives NaN).
+    - dropout: p in [0, 1]; p = 1 zeroes everything (no division); training=False or p = 0 is the
+      identity. The mask is `rng.random(x.shape) >= p` (float64 draws), so it does not reproduce
+      torch's random stream, only its distribution and scaling.
+    - Determinism: no parallel numba loop here; tiles depend on the geometry only and are summed in a
+      fixed order; OpenBLAS splits a GEMM over its output, never its reduction, so results do not
+      depend on NUMBA_NUM_THREADS (tests compare 1 and 2 threads bit for bit).
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import List, NamedTuple, Optional, Sequence
+
+import numpy as np
+
+from .._jit import njit
+from ..checks import InputError, check_float, check_generator, check_scalar, same_float_dtype
+
+
+# ---------------------------------------------------------------------------------------------------
+# linear and 1x1 convolution (GEMM in BLAS; a naive twin for the tests)
+
+
+@njit
+def _linear_forward_naive(out, x, weight, bias, has_bias):
+    # out: (N, Co), x: (N, Ci), weight: (Co, Ci), bias: (Co,) (ignored unless has_bias)
+    N, Ci = x.shape
+    Co = weight.shape[0]
+    for n in range(N):
+        for o in range(Co):
+            acc = bias[o] if has_bias else 0.0
+            for i in range(Ci):
+                acc += x[n, i] * weight[o, i]
+            out[n, o] = acc
+
+
+class LinearCache(NamedTuple):
+    x: np.ndarray  # (N, Ci), the input flattened over its leading axes
+    weight: np.ndarray  # (Co, Ci)
+    lead_shape: tuple  # the leading axes of x
+    has_bias: bool
+
+
+def linear(x: np.ndarray, weight: np.ndarray, bias: Optional[np.ndarray] = None):
+    """torch.nn.functional.linear: out = x @ weight.T + bias.
+
+    Args:
+        x: (..., Ci) float32/float64.
+        weight: (Co, Ci), x's dtype.
+        bias: (Co,) or None.
+
+    Returns:
+        out (..., Co) and the cache for `linear_backward`.
+    """
+    x = check_float("x", x)
+    if x.ndim < 1:
+        raise InputError(f"x: expected shape (..., Ci), got {tuple(x.shape)}")
+    weight = check_float("weight", weight, shape=(None, x.shape[-1]), dtype=x.dtype)
+    if bias is not None:
+        bias = check_float("bias", bias, shape=(weight.shape[0],), dtype=x.dtype)
+    lead = x.shape[:-1]
+    x2 = x.reshape(-1, x.shape[-1])
+    out = x2 @ weight.T
+    if bias is not None:
+        out += bias
+    return out.reshape(lead + (weight.shape[0],)), LinearCache(x2, weight, lead, bias is not None)
+
+
+def linear_backward(dout: np.ndarray, cache: LinearCache):
+    """(dx (..., Ci), dweight (Co, Ci), dbias (Co,) or None) for dout (..., Co)."""
+    co, ci = cache.weight.shape
+    dout = check_float("dout", dout, shape=cache.lead_shape + (co,), dtype=cache.weight.dtype)
+    d2 = dout.reshape(-1, co)
+    # forward: out[n, o] = sum_i x[n, i] * weight[o, i] + bias[o]
+    dx = (d2 @ cache.weight).reshape(cache.lead_shape + (ci,))
+    dweight = d2.T @ cache.x
+    dbias = d2.sum(axis=0) if cache.has_bias else None
+    return dx, dweight, dbias
+
+
+class Conv1x1Cache(NamedTuple):
+    x: np.ndarray  # (B, Ci, P), spatial axes flattened
+    weight: np.ndarray  # (Co, Ci)
+    weight_shape: tuple
+    spatial: tuple
+    has_bias: bool
+
+
+def conv1x1(x: np.ndarray, weight: np.ndarray, bias: Optional[np.ndarray] = None):
+    """A kernel-1 convolution over channels-first point or grid features (torch Conv1d / Conv2d, k = 1).
+
+    Args:
+        x: (B, Ci, *spatial) float32/float64, e.g. (B, Ci, N) or (B, Ci, H, W).
+        weight: (Co, Ci), (Co, Ci, 1) or (Co, Ci, 1, 1) (torch's layouts), x's dtype.
+        bias: (Co,) or None.
+
+    Returns:
+        out (B, Co, *spatial) and the cache for `conv1x1_backward`.
+    """
+    x = check_float("x", x)
+    if x.ndim < 2:
+        raise InputError(f"x: expected shape (B, Ci, ...), got {tuple(x.shape)}")
+    weight = check_float("weight", weight, dtype=x.dtype)
+    if weight.ndim < 2 or weight.shape[1] != x.shape[1] or any(s != 1 for s in weight.shape[2:]):
+        raise InputError(f"weight: expected shape (Co, {x.shape[1]}[, 1, 1]), got {tuple(weight.shape)}")
+    w2 = weight.reshape(weight.shape[0], weight.shape[1])
+    if bias is not None:
+        bias = check_float("bias", bias, shape=(w2.shape[0],), dtype=x.dtype)
+    B, Ci = x.shape[:2]
+    spatial = x.shape[2:]
+    x3 = x.reshape(B, Ci, -1)
+    out = np.matmul(w2, x3)  # (B, Co, P)
+    if bias is not None:
+        out += bias[None, :, None]
+    return out.reshape((B, w2.shape[0]) + spatial), Conv1x1Cache(x3, w2, weight.shape, spatial, bias is not None)
+
+
+def conv1x1_backward(dout: np.ndarray, cache: Conv1x1Cache):
+    """(dx (B, Ci, *spatial), dweight (weight's shape), dbias or None) for dout (B, Co, *spatial)."""
+    B, Ci, P = cache.x.shape
+    Co = cache.weight.shape[0]
+    dout = check_float("dout", dout, shape=(B, Co) + cache.spatial, dtype=cache.weight.dtype)
+    d3 = dout.reshape(B, Co, P)
+    # forward: out[b, o, p] = sum_i weight[o, i] * x[b, i, p] + bias[o]
+    dx = np.matmul(cache.weight.T, d3).reshape((B, Ci) + cache.spatial)
+    dweight = np.zeros((Co, Ci), dtype=cache.weight.dtype)
+    for b in range(B):  # batch order fixed: deterministic
+        dweight += d3[b] @ cache.x[b].T
+    dbias = d3.sum(axis=(0, 2)) if cache.has_bias else None
+    return dx, dweight.reshape(cache.weight_shape), dbias
+
+
+# ---------------------------------------------------------------------------------------------------
+# ReLU
+
+
+@njit
+def _relu_forward(out, x):
+    # out: (T,), x: (T,)  (flattened)
+    for t in range(x.shape[0]):
+        out[t] = x[t] if x[t] > 0 else 0.0
+
+
+@njit
+def _relu_backward(dx, dout, out):
+    # dx: (T,) zeroed, dout: (T,), out: (T,) the forward output
+    for t in range(dout.shape[0]):
+        # forward: out[t] = x[t] if x[t] > 0 else 0   (x > 0 exactly when out > 0; derivative 0 at 0)
+        if out[t] > 0:
+            dx[t] += dout[t]
+
+
+class ReluCache(NamedTuple):
+    out: np.ndarray  # the forward output, any shape
+
+
+def relu(x: np.ndarray):
+    """max(x, 0) for any shape; the derivative at exactly 0 is 0 (torch)."""
+    x = check_float("x", x)
+    out = np.empty(x.shape, dtype=x.dtype)
+    _relu_forward(out.reshape(-1), np.ascontiguousarray(x).reshape(-1))
+    return out, ReluCache(out)
+
+
+def relu_backward(dout: np.ndarray, cache: ReluCache) -> np.ndarray:
+    """dx (same shape) for dout."""
+    dout = check_float("dout", dout, shape=cache.out.shape, dtype=cache.out.dtype)
+    dx = np.zeros(dout.shape, dtype=dout.dtype)
+    _relu_backward(dx.reshape(-1), np.ascontiguousarray(dout).reshape(-1), cache.out.reshape(-1))
+    return dx
+
+
+# ---------------------------------------------------------------------------------------------------
+# max / mean pooling over one axis
+
+
+@njit
+def _max_pool_forward(out, arg, x):
+    # out: (A, D), arg: (A, D) int64, x: (A, S, D)  (axis moved to the middle by a reshape)
+    A, S, D = x.shape
+    for a in range(A):
+        for d in range(D):
+            best = x[a, 0, d]
+            k = 0
+            for s in range(1, S):
+                if x[a, s, d] > best:  # strict: ties keep the lowest index
+                    best = x[a, s, d]
+                    k = s
+            out[a, d] = best
+            arg[a, d] = k
+
+
+@njit
+def _max_pool_backward(dx, dout, arg):
+    # dx: (A, S, D) zeroed, dout: (A, D), arg: (A, D)
+    A, D = dout.shape
+    for a in range(A):
+        for d in range(D):
+            # forward: out[a, d] = x[a, arg[a, d], d]
+            dx[a, arg[a, d], d] += dout[a, d]
+
+
+@njit
+def _mean_pool_forward(out, x):
+    # out: (A, D), x: (A, S, D)
+    A, S, D = x.shape
+    for a in range(A):
+        for d in range(D):
+            acc = x[a, 0, d]  # S >= 1 (checked); accumulates in x's dtype
+            for s in range(1, S):
+                acc += x[a, s, d]
+            out[a, d] = acc / S
+
+
+@njit
+def _mean_pool_backward(dx, dout):
+    # dx: (A, S, D) zeroed, dout: (A, D)
+    A, S, D = dx.shape
+    for a in range(A):
+        for s in range(S):
+            for d in range(D):
+                # forward: out[a, d] = sum_s x[a, s, d] / S
+                dx[a, s, d] += dout[a, d] / S
+
+
+class PoolCache(NamedTuple):
+    shape: tuple  # x's shape
+    axis: int
+    arg: Optional[np.ndarray]  # (A, D) int64 arg-max (max pooling only)
+    dtype: np.dtype
+
+
+def _pool_view(x, axis, name="x"):
+    x = check_float(name, x)
+    if x.ndim == 0:
+        raise InputError(f"{name}: expected at least one axis, got a scalar")
+    axis = check_scalar("axis", axis, low=-x.ndim, high=x.ndim - 1, integer=True) % x.ndim
+    if x.shape[axis] == 0:
+        raise InputError(f"{name}: cannot pool over axis {axis} of size 0 (shape {tuple(x.shape)})")
+    A = int(np.prod(x.shape[:axis], dtype=np.int64))
+    D = int(np.prod(x.shape[axis + 1:], dtype=np.int64))
+    return np.ascontiguousarray(x).reshape(A, x.shape[axis], D), axis
+
+
+def max_pool(x: np.ndarray, axis: int):
+    """Max over `axis` (torch.max(x, dim)[0]); ties route the gradient to the lowest index.
+
+    Returns:
+        out (x's shape without `axis`) and the cache for `max_pool_backward`.
+    """
+    x3, axis = _pool_view(x, axis)
+    out_shape = x.shape[:axis] + x.shape[axis + 1:]
+    out = np.empty((x3.shape[0], x3.shape[2]), dtype=x.dtype)
+    arg = np.empty((x3.shape[0], x3.shape[2]), dtype=np.int64)
+    _max_pool_forward(out, arg, x3)
+    return out.reshape(out_shape), PoolCache(x.shape, axis, arg, x.dtype)
+
+
+def max_pool_backward(dout: np.ndarray, cache: PoolCache) -> np.ndarray:
+    """dx (x's shape): dout routed to the arg-max of each pooled line."""
+    out_shape = cache.shape[:cache.axis] + cache.shape[cache.axis + 1:]
+    dout = check_float("dout", dout, shape=out_shape, dtype=cache.dtype)
+    A, D = cache.arg.shape
+    dx = np.zeros((A, cache.shape[cache.axis], D), dtype=cache.dtype)
+    _max_pool_backward(dx, np.ascontiguousarray(dout).reshape(A, D), cache.arg)
+    return dx.reshape(cache.shape)
+
+
+def mean_pool(x: np.ndarray, axis: int):
+    """Mean over `axis` (torch.mean(x, dim)); summed serially in index order."""
+    x3, axis = _pool_view(x, axis)
+    out = np.empty((x3.shape[0], x3.shape[2]), dtype=x.dtype)
+    _mean_pool_forward(out, x3)
+    return out.reshape(x.shape[:axis] + x.shape[axis + 1:]), PoolCache(x.shape, axis, None, x.dtype)
+
+
+def mean_pool_backward(dout: np.ndarray, cache: PoolCache) -> np.ndarray:
+    """dx (x's shape) = dout / S broadcast along the pooled axis."""
+    out_shape = cache.shape[:cache.axis] + cache.shape[cache.axis + 1:]
+    dout = check_float("dout", dout, shape=out_shape, dtype=cache.dtype)
+    A = int(np.prod(cache.shape[:cache.axis], dtype=np.int64))
+    D = int(np.prod(cache.shape[cache.axis + 1:], dtype=np.int64))
+    dx = np.zeros((A, cache.shape[cache.axis], D), dtype=cache.dtype)
+    _mean_pool_backward(dx, np.ascontiguousarray(dout).reshape(A, D))
+    return dx.reshape(cache.shape)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Conv2d / ConvTranspose2d: im2row on channels-last images + GEMM, row2im
+
+
+@njit
+def _im2row(rows, xh, oy0, oy1, kh, kw, sh, sw, ph, pw, dh, dw):
+    # rows: ((oy1-oy0)*Wo, kh*kw*Ci), xh: (H, W, Ci) channels-last; output rows oy0..oy1-1 only.
+    # Row q = (oy - oy0)*Wo + ox holds the patch in (ky, kx, ci) order; zero outside the image.
+    # Serial on purpose: a parallel region between two multi-threaded BLAS calls makes the two thread
+    # pools wait on each other (measured 10x slower on 2 cores); the copy is cheap next to the GEMM.
+    H, W, Ci = xh.shape
+    Wo = (W + 2 * pw - dw * (kw - 1) - 1) // sw + 1
+    for oy in range(oy0, oy1):
+        for ox in range(Wo):
+            q = (oy - oy0) * Wo + ox
+            for ky in range(kh):
+                iy = oy * sh - ph + ky * dh
+                for kx in range(kw):
+                    ix = ox * sw - pw + kx * dw
+                    r0 = (ky * kw + kx) * Ci
+                    if iy >= 0 and iy < H and ix >= 0 and ix < W:
+                        for c in range(Ci):
+                            rows[q, r0 + c] = xh[iy, ix, c]
+                    else:
+                        for c in range(Ci):
+                            rows[q, r0 + c] = 0
+
+
+@njit
+def _row2im(xh, rows, oy0, oy1, kh, kw, sh, sw, ph, pw, dh, dw):
+    # xh: (H, W, Ci) accumulated into (+=), rows: ((oy1-oy0)*Wo, kh*kw*Ci); the adjoint of _im2row.
+    # Serial, positions and taps in a fixed order: deterministic.
+    H, W, Ci = xh.shape
+    Wo = (W + 2 * pw - dw * (kw - 1) - 1) // sw + 1
+    for oy in range(oy0, oy1):
+        for ox in range(Wo):
+            q = (oy - oy0) * Wo + ox
+            for ky in range(kh):
+                iy = oy * sh - ph + ky * dh
+                if iy < 0 or iy >= H:
+                    continue
+                for kx in range(kw):
+                    ix = ox * sw - pw + kx * dw
+                    if ix >= 0 and ix < W:
+                        r0 = (ky * kw + kx) * Ci
+                        for c in range(Ci):
+                            # forward (im2row): rows[q, (ky*kw + kx)*Ci + c] = xh[iy, ix, c]
+                            xh[iy, ix, c] += rows[q, r0 + c]
+
+
+@njit
+def _conv_forward_naive(out, x, weight, transposed, sh, sw, ph, pw, dh, dw):
+    # Direct loops over (small position, tap) pairs (the test twin of both convolutions), out zeroed:
+    #   conv2d (transposed False):  out (B, Co, Ho, Wo) small, x (B, Ci, H, W) big, weight (Co, Ci, kh, kw)
+    #   conv_transpose2d (True):     out (B, Co, Ho, Wo) big, x (B, Ci, H, W) small, weight (Ci, Co, kh, kw)
+    B, Ci = x.shape[0], x.shape[1]
+    Co, kh, kw = out.shape[1], weight.shape[2], weight.shape[3]
+    sm = x if transposed else out
+    big = out if transposed else x
+    Hs, Ws, Hb, Wb = sm.shape[2], sm.shape[3], big.shape[2], big.shape[3]
+    for b in range(B):
+        for o in range(Co):
+            for i in range(Ci):
+                for y in range(Hs):
+                    for xx in range(Ws):
+                        for ky in range(kh):
+                            Y = y * sh - ph + ky * dh
+                            if Y < 0 or Y >= Hb:
+                                continue
+                            for kx in range(kw):
+                                X = xx * sw - pw + kx * dw
+                                if X < 0 or X >= Wb:
+                                    continue
+                                if transposed:
+                                    out[b, o, Y, X] += x[b, i, y, xx] * weight[i, o, ky, kx]
+                                else:
+                                    out[b, o, y, xx] += weight[o, i, ky, kx] * x[b, i, Y, X]
+
+
+def _pair(name, v, low):
+    if np.isscalar(v):
+        v = (v, v)
+    if not isinstance(v, (tuple, list)) or len(v) != 2:
+        raise InputError(f"{name}: expected an int or a pair of ints, got {v!r}")
+    return tuple(check_scalar(name, e, low=low, integer=True) for e in v)
+
+
+class ConvGeometry(NamedTuple):
+    kh: int
+    kw: int
+    sh: int
+    sw: int
+    ph: int
+    pw: int
+    dh: int
+    dw: int
+
+    def out_size(self, h, w):
+        """Conv2d output size for an (h, w) input."""
+        return ((h + 2 * self.ph - self.dh * (self.kh - 1) - 1) // self.sh + 1,
+                (w + 2 * self.pw - self.dw * (self.kw - 1) - 1) // self.sw + 1)
+
+    def args(self):
+        return (self.kh, self.kw, self.sh, self.sw, self.ph, self.pw, self.dh, self.dw)
+
+    @property
+    def plain_1x1(self):
+        return self.kh == 1 and self.kw == 1 and self.sh == 1 and self.sw == 1 and self.ph == 0 and self.pw == 0
+
+
+def _geometry(kh, kw, stride, padding, dilation):
+    sh, sw = _pair("stride", stride, 1)
+    ph, pw = _pair("padding", padding, 0)
+    dh, dw = _pair("dilation", dilation, 1)
+    return ConvGeometry(kh, kw, sh, sw, ph, pw, dh, dw)
+
+
+TILE_ELEMENTS = 1 << 20
+"""Size bound of one im2row tile (positions x K; 4 MiB in float32): the tile is written and read by
+its GEMM while it is still in cache. Tiles depend on the geometry only (never on the machine or the
+thread count), so the summation order, and the bits, are fixed."""
+
+_SCRATCH = threading.local()
+
+
+def _scratch(slot: str, n: int, dtype) -> np.ndarray:
+    """A reused per-thread 1-D work buffer of at least n entries, used only inside one op call."""
+    key = f"{slot}_{np.dtype(dtype).name}"
+    buf = getattr(_SCRATCH, key, None)
+    if buf is None or buf.size < n:
+        buf = np.empty(n, dtype=dtype)
+        setattr(_SCRATCH, key, buf)
+    return buf[:n]
+
+
+def _tile_rows(k, ho, wo):
+    """Output rows per tile: balanced tiles of at most TILE_ELEMENTS / k positions (at least one row)."""
+    if ho <= 0:
+        return 1
+    step = max(1, TILE_ELEMENTS // max(k * wo, 1))
+    n_tiles = -(-ho // step)
+    return -(-ho // n_tiles)
+
+
+def _tiles(ho, wo, k):
+    """Row ranges (oy0, oy1) covering ho output rows."""
+    step = _tile_rows(k, ho, wo)
+    return [(r, min(ho, r + step)) for r in range(0, ho, step)]
+
+
+class _Rows:
+    """im2row / row2im of one channels-last image, tile by tile, through a reused scratch buffer."""
+
+    def __init__(self, g, channels, ho, wo, dtype, slot):
+        self.g, self.k, self.wo = g, channels * g.kh * g.kw, wo
+        self.buf = _scratch(slot, self.k * _tile_rows(self.k, ho, wo) * wo, dtype)
+
+    def block(self, oy0, oy1):
+        """A (n, K) block of the scratch buffer for output rows oy0..oy1."""
+        n = (oy1 - oy0) * self.wo
+        return self.buf[:self.k * n].reshape(n, self.k)
+
+    def rows(self, xh, oy0, oy1):
+        """(n, K) patches of output rows oy0..oy1 of xh (H, W, C)."""
+        r = self.block(oy0, oy1)
+        _im2row(r, xh, oy0, oy1, *self.g.args())
+        return r
+
+    def scatter(self, xh, r, oy0, oy1):
+        """xh (H, W, C) += row2im(r) for output rows oy0..oy1."""
+        _row2im(xh, r, oy0, oy1, *self.g.args())
+
+
+def _channels_last(img):
+    """(C, H, W) -> a C-contiguous (H, W, C) copy."""
+    return np.ascontiguousarray(img.transpose(1, 2, 0))
+
+
+class Conv2dCache(NamedTuple):
+    x: np.ndarray  # (B, Ci, H, W); the patches are rebuilt in the backward (no K x Ho*Wo memory kept)
+    weight: np.ndarray  # (Co, Ci, kh, kw)
+    geometry: ConvGeometry
+    out_hw: tuple
+    has_bias: bool
+    inner: Optional[Conv1x1Cache]  # the conv1x1 cache of a plain 1x1 convolution, else None
+
+
+def _check_conv_inputs(x, weight, bias, transposed):
+    x = check_float("x", x, shape=(None, None, None, None))
+    weight = check_float("weight", weight, shape=(None, None, None, None), dtype=x.dtype)
+    ci_axis = 0 if transposed else 1
+    if weight.shape[ci_axis] != x.shape[1]:
+        lay = "(Ci, Co, kh, kw)" if transposed else "(Co, Ci, kh, kw)"
+        raise InputError(f"weight: expected layout {lay} with Ci = {x.shape[1]}, got {tuple(weight.shape)}")
+    if weight.shape[2] < 1 or weight.shape[3] < 1:
+        raise InputError(f"weight: expected a kernel of at least 1 x 1, got {tuple(weight.shape)}")
+    co = weight.shape[1] if transposed else weight.shape[0]
+    if bias is not None:
+        bias = check_float("bias", bias, shape=(co,), dtype=x.dtype)
+    return np.ascontiguousarray(x), np.ascontiguousarray(weight), bias
+
+
+def conv2d(x: np.ndarray, weight: np.ndarray, bias: Optional[np.ndarray] = None, stride=1, padding=0,
+           dilation=1):
+    """torch.nn.functional.conv2d (groups 1): zero padding, stride, dilation.
+
+    Args:
+        x: (B, Ci, H, W) float32/float64.
+        weight: (Co, Ci, kh, kw), x's dtype.
+        bias: (Co,) or None.
+        stride, padding, dilation: int or (h, w) pair.
+
+    Returns:
+        out (B, Co, Ho, Wo), Ho = (H + 2 ph - dh (kh - 1) - 1) // sh + 1 (Wo alike), and the cache.
+    """
+    x, weight, bias = _check_conv_inputs(x, weight, bias, transposed=False)
+    Co, Ci, kh, kw = weight.shape
+    g = _geometry(kh, kw, stride, padding, dilation)
+    ho, wo = g.out_size(x.shape[2], x.shape[3])
+    if ho <= 0 or wo <= 0:
+        raise InputError(f"x: spatial size {x.shape[2:]} too small for kernel {(kh, kw)} with this padding/dilation")
+    B = x.shape[0]
+    if g.plain_1x1:  # one channels-first GEMM, no patches
+        out, inner = conv1x1(x, weight, bias)
+        return out, Conv2dCache(x, weight, g, (ho, wo), bias is not None, inner)
+    out = np.empty((B, Co, ho * wo), dtype=x.dtype)
+    w2t = np.ascontiguousarray(weight.transpose(2, 3, 1, 0)).reshape(kh * kw * Ci, Co)  # (K, Co), (ky, kx, ci)
+    rows = _Rows(g, Ci, ho, wo, x.dtype, "rows")
+    tile = _scratch("tile", _tile_rows(rows.k, ho, wo) * wo * Co, x.dtype)
+    for b in range(B):
+        xh = _channels_last(x[b])
+        for oy0, oy1 in _tiles(ho, wo, rows.k):
+            n = (oy1 - oy0) * wo
+            t = tile[:n * Co].reshape(n, Co)
+            # forward: out[b, :, q] = sum_k w2t[k, :] * rows[q, k] + bias
+            np.matmul(rows.rows(xh, oy0, oy1), w2t, out=t)
+            out[b, :, oy0 * wo:oy1 * wo] = t.T
+    if bias is not None:
+        out += bias[None, :, None]
+    return out.reshape(B, Co, ho, wo), Conv2dCache(x, weight, g, (ho, wo), bias is not None, None)
+
+
+def conv2d_backward(dout: np.ndarray, cache: Conv2dCache):
+    """(dx (B, Ci, H, W), dweight (Co, Ci, kh, kw), dbias (Co,) or None) for dout (B, Co, Ho, Wo)."""
+    x, weight, g = cache.x, cache.weight, cache.geometry
+    B, Ci, H, W = x.shape
+    Co, _, kh, kw = weight.shape
+    ho, wo = cache.out_hw
+    dout = check_float("dout", dout, shape=(B, Co, ho, wo), dtype=x.dtype)
+    if cache.inner is not None:
+        return conv1x1_backward(dout, cache.inner)
+    d3 = np.ascontiguousarray(dout).reshape(B, Co, ho * wo)
+    dbias = d3.sum(axis=(0, 2)) if cache.has_bias else None
+    w2t = np.ascontiguousarray(weight.transpose(2, 3, 1, 0)).reshape(kh * kw * Ci, Co)
+    dw2t = np.zeros(w2t.shape, dtype=x.dtype)
+    dx = np.empty(x.shape, dtype=x.dtype)
+    rows = _Rows(g, Ci, ho, wo, x.dtype, "rows")
+    drows = _Rows(g, Ci, ho, wo, x.dtype, "drows")
+    for b in range(B):  # batch and tile order fixed: deterministic
+        xh = _channels_last(x[b])
+        dxh = np.zeros((H, W, Ci), dtype=x.dtype)
+        for oy0, oy1 in _tiles(ho, wo, rows.k):
+            dt = d3[b, :, oy0 * wo:oy1 * wo].T  # (n, Co)
+            # forward: out[b, :, q] = sum_k w2t[k, :] * rows[q, k]
+            dw2t += rows.rows(xh, oy0, oy1).T @ dt
+            dr = drows.block(oy0, oy1)
+            np.matmul(dt, w2t.T, out=dr)
+            drows.scatter(dxh, dr, oy0, oy1)
+        dx[b] = dxh.transpose(2, 0, 1)
+    dweight = np.ascontiguousarray(dw2t.reshape(kh, kw, Ci, Co).transpose(3, 2, 0, 1))
+    return dx, dweight, dbias
+
+
+class ConvTranspose2dCache(NamedTuple):
+    x: np.ndarray  # (B, Ci, H, W)
+    weight: np.ndarray  # (Ci, Co, kh, kw)
+    geometry: ConvGeometry  # of the adjoint conv2d (output -> input)
+    out_hw: tuple
+    has_bias: bool
+    inner: Optional[Conv1x1Cache]  # kernel 1, stride 1, no padding: conv1x1 with weight^T, else None
+
+
+def conv_transpose2d(x: np.ndarray, weight: np.ndarray, bias: Optional[np.ndarray] = None, stride=1, padding=0,
+                     output_padding=0, dilation=1):
+    """torch.nn.functional.conv_transpose2d (groups 1), the adjoint of conv2d with the same geometry.
+
+    Args:
+        x: (B, Ci, H, W) float32/float64.
+        weight: (Ci, Co, kh, kw) (torch's ConvTranspose2d layout), x's dtype.
+        bias: (Co,) or None.
+        stride, padding, output_padding, dilation: int or (h, w) pair; output_padding < stride or dilation.
+
+    Returns:
+        out (B, Co, Ho, Wo), Ho = (H - 1) sh - 2 ph + dh (kh - 1) + oph + 1 (Wo alike), and the cache.
+    """
+    x, weight, bias = _check_conv_inputs(x, weight, bias, transposed=True)
+    Ci, Co, kh, kw = weight.shape
+    g = _geometry(kh, kw, stride, padding, dilation)
+    oph, opw = _pair("output_padding", output_padding, 0)
+    if oph >= max(g.sh, g.dh) or opw >= max(g.sw, g.dw):
+        raise InputError(f"output_padding: expected < stride or dilation, got {(oph, opw)}")
+    B, _, H, W = x.shape
+    ho = (H - 1) * g.sh - 2 * g.ph + g.dh * (kh - 1) + oph + 1
+    wo = (W - 1) * g.sw - 2 * g.pw + g.dw * (kw - 1) + opw + 1
+    if ho <= 0 or wo <= 0:
+        raise InputError(f"x: output size {(ho, wo)} is not positive for input {(H, W)} and this padding")
+    if g.out_size(ho, wo) != (H, W):
+        raise InputError(f"padding: geometry does not invert for input {(H, W)} -> output {(ho, wo)}")
+    if g.plain_1x1:  # out[b] = weight^T @ x[b]: a conv1x1 with the transposed weight
+        out, inner = conv1x1(x, np.ascontiguousarray(weight.reshape(Ci, Co).T), bias)
+        return out, ConvTranspose2dCache(x, weight, g, (ho, wo), bias is not None, inner)
+    x3 = x.reshape(B, Ci, H * W)
+    w2 = np.ascontiguousarray(weight.transpose(0, 2, 3, 1)).reshape(Ci, kh * kw * Co)  # (Ci, K), (ky, kx, co)
+    out = np.empty((B, Co, ho, wo), dtype=x.dtype)
+    rows = _Rows(g, Co, H, W, x.dtype, "rows")
+    for b in range(B):
+        outh = np.zeros((ho, wo, Co), dtype=x.dtype)
+        for y0, y1 in _tiles(H, W, rows.k):
+            # the output image's patches at input positions y0..y1, scattered by row2im
+            # (conv2d's dx path): rows[q, k] = sum_ci x[b, ci, q] * w2[ci, k]
+            r = rows.block(y0, y1)
+            np.matmul(x3[b, :, y0 * W:y1 * W].T, w2, out=r)
+            rows.scatter(outh, r, y0, y1)
+        out[b] = outh.transpose(2, 0, 1)
+    if bias is not None:
+        out += bias[None, :, None, None]
+    return out, ConvTranspose2dCache(x, weight, g, (ho, wo), bias is not None, None)
+
+
+def conv_transpose2d_backward(dout: np.ndarray, cache: ConvTranspose2dCache):
+    """(dx (B, Ci, H, W), dweight (Ci, Co, kh, kw), dbias (Co,) or None) for dout (B, Co, Ho, Wo)."""
+    x, weight, g = cache.x, cache.weight, cache.geometry
+    B, Ci, H, W = x.shape
+    _, Co, kh, kw = weight.shape
+    ho, wo = cache.out_hw
+    dout = check_float("dout", dout, shape=(B, Co, ho, wo), dtype=x.dtype)
+    if cache.inner is not None:
+        # forward: out = conv1x1(x, weight^T)
+        dx, dwt, dbias = conv1x1_backward(dout, cache.inner)
+        return dx, np.ascontiguousarray(dwt.T).reshape(weight.shape), dbias
+    dout = np.ascontiguousarray(dout)
+    dbias = dout.sum(axis=(0, 2, 3)) if cache.has_bias else None
+    x3 = x.reshape(B, Ci, H * W)
+    w2 = np.ascontiguousarray(weight.transpose(0, 2, 3, 1)).reshape(Ci, kh * kw * Co)
+    dw2 = np.zeros(w2.shape, dtype=x.dtype)
+    dx = np.empty((B, Ci, H * W), dtype=x.dtype)
+    drows = _Rows(g, Co, H, W, x.dtype, "drows")
+    for b in range(B):  # batch and tile order fixed: deterministic
+        douth = _channels_last(dout[b])
+        for y0, y1 in _tiles(H, W, drows.k):
+            # forward: rows = x[b, :, tile]^T @ w2, out = row2im(rows); so d(rows) = im2row(dout)
+            dr = drows.rows(douth, y0, y1)
+            dx[b, :, y0 * W:y1 * W] = w2 @ dr.T
+            dw2 += x3[b, :, y0 * W:y1 * W] @ dr
+    dweight = np.ascontiguousarray(dw2.reshape(Ci, kh, kw, Co).transpose(0, 3, 1, 2))
+    return dx.reshape(x.shape), dweight, dbias
+
+
+# ---------------------------------------------------------------------------------------------------
+# zero padding, dropout, concatenation
+
+
+class ZeroPadCache(NamedTuple):
+    shape: tuple  # x's shape
+    pad: tuple  # (top, bottom, left, right)
+    dtype: np.dtype
+
+
+def zero_pad2d(x: np.ndarray, padding):
+    """torch.nn.ZeroPad2d: zeros around the last two axes of x (..., H, W).
+
+    Args:
+        x: (..., H, W) float32/float64.
+        padding: int, or (left, right, top, bottom) as torch.nn.ZeroPad2d.
+
+    Returns:
+        out (..., H + top + bottom, W + left + right) and the cache.
+    """
+    x = check_float("x", x)
+    if x.ndim < 2:
+        raise InputError(f"x: expected shape (..., H, W), got {tuple(x.shape)}")
+    if np.isscalar(padding):
+        padding = (padding,) * 4
+    if not isinstance(padding, (tuple, list)) or len(padding) != 4:
+        raise InputError(f"padding: expected an int or (left, right, top, bottom), got {padding!r}")
+    left, right, top, bottom = (check_scalar("padding", p, low=0, integer=True) for p in padding)
+    H, W = x.shape[-2:]
+    out = np.zeros(x.shape[:-2] + (H + top + bottom, W + left + right), dtype=x.dtype)
+    out[..., top:top + H, left:left + W] = x
+    return out, ZeroPadCache(x.shape, (top, bottom, left, right), x.dtype)
+
+
+def zero_pad2d_backward(dout: np.ndarray, cache: ZeroPadCache) -> np.ndarray:
+    """dx (x's shape): the interior of dout (the padding receives no input)."""
+    top, bottom, left, right = cache.pad
+    H, W = cache.shape[-2:]
+    dout = check_float("dout", dout, shape=cache.shape[:-2] + (H + top + bottom, W + left + right), dtype=cache.dtype)
+    # forward: out[..., top + y, left + x] = x[..., y, x]
+    return dout[..., top:top + H, left:left + W].copy()
+
+
+class DropoutCache(NamedTuple):
+    scale_mask: Optional[np.ndarray]  # keep / (1 - p) in x's dtype; None for the identity
+
+
+def dropout(x: np.ndarray, p: float, rng: Optional[np.random.Generator], training: bool = True):
+    """torch.nn.functional.dropout (inverted): zero each value with probability p, scale the rest by 1/(1-p).
+
+    Args:
+        x: any shape, float32/float64.
+        p: drop probability in [0, 1].
+        rng: the Generator drawing the mask (`rng.random(x.shape) >= p` keeps); may be None when the
+            op is the identity (training False or p = 0).
+        training: False gives the identity (eval mode), as torch.
+
+    Returns:
+        out (x's shape) and the cache (the scaled mask).
+    """
+    x = check_float("x", x)
+    p = check_scalar("p", p, low=0.0, high=1.0)
+    if not training or p == 0.0:
+        return x.copy(), DropoutCache(None)
+    rng = check_generator("rng", rng)
+    keep = rng.random(x.shape) >= p
+    scale = 0.0 if p == 1.0 else 1.0 / (1.0 - p)
+    scale_mask = (keep * scale).astype(x.dtype)
+    return x * scale_mask, DropoutCache(scale_mask)
+
+
+def dropout_backward(dout: np.ndarray, cache: DropoutCache) -> np.ndarray:
+    """dx = dout * mask / (1 - p) (or dout for the identity)."""
+    dout = check_float("dout", dout)
+    if cache.scale_mask is None:
+        return dout.copy()
+    check_float("dout", dout, shape=cache.scale_mask.shape, dtype=cache.scale_mask.dtype)
+    # forward: out = x * keep / (1 - p)
+    return dout * cache.scale_mask
+
+
+class ConcatCache(NamedTuple):
+    sizes: tuple  # each input's extent along the axis
+    axis: int
+    shape: tuple  # the output's shape
+    dtype: np.dtype
+
+
+def concat(xs: Sequence[np.ndarray], axis: int = -1):
+    """torch.cat(xs, dim=axis); every input of one float dtype, equal shapes off the axis.
+
+    Returns:
+        out and the cache for `concat_backward`.
+    """
+    if not isinstance(xs, (list, tuple)) or len(xs) == 0:
+        raise InputError(f"xs: expected a non-empty list of arrays, got {type(xs).__name__}")
+    xs = [check_float(f"xs[{i}]", x) for i, x in enumerate(xs)]
+    same_float_dtype(**{f"xs[{i}]": x for i, x in enumerate(xs)})
+    nd = xs[0].ndim
+    if nd == 0:
+        raise InputError("xs[0]: expected at least one axis, got a scalar")
+    axis = check_scalar("axis", axis, low=-nd, high=nd - 1, integer=True) % nd
+    ref = xs[0].shape[:axis] + xs[0].shape[axis + 1:]
+    for i, x in enumerate(xs):
+        if x.ndim != nd or x.shape[:axis] + x.shape[axis + 1:] != ref:
+            raise InputError(f"xs[{i}]: expected shape {xs[0].shape[:axis]} + (*,) + {xs[0].shape[axis + 1:]}, "
+                             f"got {tuple(x.shape)}")
+    out = np.concatenate(xs, axis=axis)
+    return out, ConcatCache(tuple(x.shape[axis] for x in xs), axis, out.shape, out.dtype)
+
+
+def concat_backward(dout: np.ndarray, cache: ConcatCache) -> List[np.ndarray]:
+    """The pieces of dout along the axis, one per input, as contiguous arrays."""
+    dout = check_float("dout", dout, shape=cache.shape, dtype=cache.dtype)
+    # forward: out[..., offset_i + j, ...] = xs[i][..., j, ...]
+    bounds = np.cumsum((0,) + cache.sizes)
+    index = [slice(None)] * dout.ndim
+    pieces = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        index[cache.axis] = slice(int(a), int(b))
+        pieces.append(np.ascontiguousarray(dout[tuple(index)]))
+    return pieces
