@@ -85,7 +85,7 @@ def load_npz(path: str) -> Dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError, KeyError) as e:
+    except Exception as e:  # a corrupted member header can fail in the tokenizer, ast, zip or format code
         raise NpzFormatError(f"{path}: not a readable pickle-free .npz ({type(e).__name__}: {e})") from e
 
 

@@ -93,7 +93,7 @@ def main(argv=None):
     xyz = points[:, :3].astype(np.float64)
     uv, depth, _ = lidar_to_img(xyz, P2, R0, Tr)
     keep = fov_mask(uv, depth, image.shape[:2])
-    uv_in, depth_in, xyz_in = uv[keep], depth[keep], xyz[keep]
+    uv_in, depth_in = uv[keep], depth[keep]
     print(f"    in the camera's field of view: {keep.sum()} points, depth {depth_in.min():.1f} .. {depth_in.max():.1f} m")
     canvas = (image * 0.6).astype(np.uint8)
     order = np.argsort(-depth_in)  # far first, so near points are drawn on top

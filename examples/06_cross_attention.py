@@ -11,7 +11,6 @@ OpenCV, and runs one backward pass to show how the gradient reaches the features
 
 import argparse
 import os
-import tempfile
 
 import cv2
 import numpy as np
@@ -56,8 +55,7 @@ def draw(weights_per_stage, path):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    default_out = os.path.join(tempfile.gettempdir(), "cmfiou_ref_examples", "06_cross_attention.png")
-    ap.add_argument("--out", default=default_out, help="the PNG to write")
+    ap.add_argument("--out", default="out", help="output folder for 06_cross_attention.png (default ./out)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
@@ -93,8 +91,9 @@ def main(argv=None):
     for i in range(STAGES):
         print(f"  stage {i}: " + " ".join(f"{v:7.3f}" for v in norms[i]))
 
-    draw(shown, args.out)
-    print(f"\nattention weights drawn to {args.out}")
+    path = os.path.join(args.out, "06_cross_attention.png")
+    draw(shown, path)
+    print(f"\nattention weights drawn to {path}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,3 @@
-import json
 
 from cmfiou_ref.bench.registry import BenchContext, record, time_call
 from cmfiou_ref.cli import main

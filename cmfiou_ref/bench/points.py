@@ -8,12 +8,12 @@ cKDTree (tree build + query_ball_point; it returns every neighbour within r, our
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 
 from ..ops.ball_query import ball_query
 from ..ops.fps import _fps_forward_naive, furthest_point_sample
+from ._kitti import kitti_fov_points
 from .registry import bench, record, time_call
 
 _N, _NPOINT = 20000, 4096
@@ -21,18 +21,14 @@ _RADIUS, _NSAMPLE = 0.8, 16
 
 
 def _cloud(ctx):
-    """(n, 3) float64: the front 90 degrees of shared KITTI frame 000000, subsampled; else synthetic."""
+    """(n, 3) float64: shared KITTI frame 000000 cropped to the camera FOV, subsampled; else synthetic."""
     n = 2000 if ctx.quick else _N
-    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    for root in (os.path.join(repo, os.pardir, "shared", "data", "kitti_samples"),
-                 os.path.join("/work", "shared", "data", "kitti_samples")):
-        path = os.path.join(root, "training", "velodyne", "000000.bin")
-        if os.path.isfile(path):
-            pts = np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3]
-            front = pts[(pts[:, 0] > 0) & (np.abs(pts[:, 1]) < pts[:, 0])]
-            if front.shape[0] >= n:
-                keep = np.sort(np.random.default_rng(0).choice(front.shape[0], n, replace=False))
-                return front[keep].astype(np.float64), "kitti 000000 front"
+    pts = kitti_fov_points()
+    if pts is not None:
+        pts = pts[:, :3]
+        if pts.shape[0] >= n:
+            keep = np.sort(np.random.default_rng(0).choice(pts.shape[0], n, replace=False))
+            return pts[keep].astype(np.float64), "kitti 000000 camera FOV"
     xyz = np.random.default_rng(0).uniform([0, -40, -3], [70.4, 40, 1], size=(n, 3))
     return xyz, "synthetic uniform"
 

@@ -18,13 +18,14 @@ that interleaved GEMM rate and our fraction of it beside the registry's once-per
 
 from __future__ import annotations
 
-import os
 import time
 
 import numpy as np
 
 from ..ops.rulebook import build_rulebook, inverse_rulebook
 from ..ops.sparse_conv import sparse_conv, sparse_conv_backward
+from ..ops.voxelize import voxelize
+from ._kitti import kitti_fov_points
 from .registry import bench, record
 
 RANGE = (0.0, -40.0, -3.0, 70.4, 40.0, 1.0)
@@ -32,60 +33,14 @@ VOXEL = 0.05
 SHAPE_ZYX = (81, 1600, 1408)
 
 
-def _kitti_root():
-    here = os.path.dirname(os.path.abspath(__file__))
-    return os.path.normpath(os.path.join(here, "..", "..", "..", "shared", "data", "kitti_samples", "training"))
-
-
-def _calib(path):
-    mats = {}
-    with open(path, "r", encoding="utf-8") as f:
-        for line in f:
-            if ":" in line:
-                k, v = line.split(":", 1)
-                mats[k.strip()] = np.array([float(t) for t in v.split()])
-    P2 = mats["P2"].reshape(3, 4)
-    R0 = np.eye(4)
-    R0[:3, :3] = mats["R0_rect"].reshape(3, 3)
-    Tr = np.eye(4)
-    Tr[:3, :4] = mats["Tr_velo_to_cam"].reshape(3, 4)
-    return P2, R0, Tr
-
-
 def kitti_voxels(frame="000000"):
     """(indices (V, 4) int32 [0, z, y, x], a description) of the FOV-cropped frame, or (None, why)."""
-    root = _kitti_root()
-    bin_path = os.path.join(root, "velodyne", frame + ".bin")
-    if not os.path.exists(bin_path):
-        return None, f"{bin_path} not found"
-    pts = np.fromfile(bin_path, dtype=np.float32).reshape(-1, 4).astype(np.float64)
-    P2, R0, Tr = _calib(os.path.join(root, "calib", frame + ".txt"))
-    hom = np.concatenate([pts[:, :3], np.ones((len(pts), 1))], axis=1)
-    rect = hom @ (R0 @ Tr).T
-    img = rect @ P2.T
-    depth = img[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = img[:, 0] / depth, img[:, 1] / depth
-    h, w = 375, 1242
-    try:
-        import cv2
-
-        im = cv2.imread(os.path.join(root, "image_2", frame + ".png"))
-        if im is not None:
-            h, w = im.shape[:2]
-    except ImportError:
-        pass
-    fov = (depth >= 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    p = pts[fov, :3]
-    lo, hi = np.array(RANGE[:3]), np.array(RANGE[3:])
-    p = p[((p >= lo) & (p < hi)).all(axis=1)]
-    xyz = np.floor((p - lo) / VOXEL).astype(np.int64)
-    xyz = np.minimum(xyz, np.array([1407, 1599, 79]))
-    zyx = xyz[:, ::-1]
-    _, first = np.unique(zyx, axis=0, return_index=True)
-    zyx = zyx[np.sort(first)]
-    idx = np.concatenate([np.zeros((len(zyx), 1), np.int64), zyx], axis=1).astype(np.int32)
-    return idx, f"KITTI {frame}: {int(fov.sum())} FOV points, {len(idx)} voxels"
+    pts = kitti_fov_points(frame)
+    if pts is None:
+        return None, "the shared KITTI samples were not found"
+    # one site per occupied voxel, in first-point order (the voxelizer's rule, no voxel limit)
+    _, coords, _ = voxelize(pts, RANGE, (VOXEL, VOXEL, VOXEL), 1, len(pts))
+    return coords, f"KITTI {frame}: {len(pts)} FOV points, {len(coords)} voxels"
 
 
 def _spconv_layer(layer_kind, idx, feats, ci, co, w, cached):

@@ -4,41 +4,16 @@ spconv 2.x's CPU Point2VoxelCPU3d on the same input as the reference when spconv
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 
 from ..conventions import POINT_CLOUD_RANGE, VOXEL_SIZE
 from ..ops.voxelize import mean_vfe, voxelize
+from ._kitti import kitti_fov_points
 from .registry import bench, record, time_call
 
 _MAX_POINTS = 5
 _MAX_VOXELS = 40000  # upstream test-time MAX_NUMBER_OF_VOXELS
-
-
-def _samples_dir():
-    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    for path in (os.path.join(repo, os.pardir, "shared", "data", "kitti_samples"),
-                 os.path.join("/work", "shared", "data", "kitti_samples")):
-        if os.path.isdir(os.path.join(path, "training")):
-            return path
-    return None
-
-
-def _kitti_fov_frame(frame="000000"):
-    """(N, 4) float32 FOV-cropped points of a shared KITTI frame, or None when unavailable."""
-    root = _samples_dir()
-    if root is None:
-        return None
-    try:
-        from ..data.calib import fov_crop, read_calib
-        from ..data.kitti import read_image_shape, read_velodyne
-    except ImportError:
-        return None
-    t = os.path.join(root, "training")
-    pts = read_velodyne(os.path.join(t, "velodyne", frame + ".bin"))
-    calib = read_calib(os.path.join(t, "calib", frame + ".txt"))
-    return fov_crop(pts, calib, read_image_shape(os.path.join(t, "image_2", frame + ".png")))
 
 
 def _spconv_reference(points, repeat):
@@ -76,7 +51,7 @@ def bench_voxelize(ctx):
                          axis=1).astype(np.float32)
     out = _records(ctx, "uniform float32", pts)
     if not ctx.quick:
-        frame = _kitti_fov_frame()
+        frame = kitti_fov_points()
         if frame is not None:
             out += _records(ctx, "KITTI 000000 FOV", np.ascontiguousarray(frame, dtype=np.float32))
     return out

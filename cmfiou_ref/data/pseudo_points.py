@@ -225,10 +225,10 @@ def read_velodyne_depth(path) -> np.ndarray:
     """Read a velodyne_depth .npy as float32 (N, 8) (upstream `np.load(...).astype(float32)`), validated."""
     try:
         a = np.load(os.fspath(path), allow_pickle=False)
-    except (ValueError, OSError, EOFError, SyntaxError, TypeError, KeyError) as e:
-        if isinstance(e, FileNotFoundError):
-            raise
-        raise KittiFormatError(path, 0, f"not a readable .npy array ({e})") from None
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # a corrupted header can fail in the tokenizer, ast, zip or format code
+        raise KittiFormatError(path, 0, f"not a readable .npy array ({type(e).__name__}: {e})") from None
     if not isinstance(a, np.ndarray) or a.ndim != 2 or a.shape[1] != 8 or a.dtype.kind != "f":
         raise KittiFormatError(path, 0, f"expected a float (N, 8) array, got {getattr(a, 'dtype', None)} "
                                         f"{getattr(a, 'shape', None)}")
