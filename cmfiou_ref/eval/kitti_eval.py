@@ -398,7 +398,8 @@ class _Flat:
 
 
 def _eval_one(flat: _Flat, cleaned, metric: int, min_overlap: float, compute_aos: bool):
-    """(precision (41,), recall (41,), aos (41,)) after the max-suffix, for one class/level/overlap."""
+    """(precision (41,) and aos (41,) after the max-suffix, recall (41,) at each threshold) for one
+    class / level / overlap."""
     ig, idt, dc, dc_off, nvalid = cleaned
     ov = flat.overlaps[metric]
     args = (ov, flat.ov_off, flat.gt_off, flat.dt_off, dc_off, flat.gt_alpha, flat.dt_alpha, flat.dt_score,
@@ -421,9 +422,10 @@ def _eval_one(flat: _Flat, cleaned, metric: int, min_overlap: float, compute_aos
         prec[:T] = np.where(pr[:, 0] + pr[:, 1] > 0, pr[:, 0] / (pr[:, 0] + pr[:, 1]), 0.0)
         if compute_aos:
             aos[:T] = np.where(pr[:, 0] + pr[:, 1] > 0, pr[:, 3] / (pr[:, 0] + pr[:, 1]), 0.0)
-    # precision[i] = max(precision[i:]) (and the same for recall / aos), as the official code does
+    # precision[i] = max(precision[i:]) and the same for aos, as the official code does (it also
+    # takes that maximum of the recall, which makes every entry the final recall; the recall returned
+    # here is the one at each threshold, for the precision-recall curves)
     prec[:T] = np.maximum.accumulate(prec[:T][::-1])[::-1]
-    rec[:T] = np.maximum.accumulate(rec[:T][::-1])[::-1]
     aos[:T] = np.maximum.accumulate(aos[:T][::-1])[::-1]
     return prec, rec, aos
 
