@@ -74,10 +74,14 @@ def check_index(name: str, x, shape=None, low=None, high=None):
 
 def check_scalar(name: str, value, low=None, high=None, integer=False, low_inclusive=True, high_inclusive=True):
     """A finite real (or integer) scalar within [low, high] (bounds inclusive unless told)."""
-    if isinstance(value, (bool, np.bool_)) or not np.isscalar(value):
-        raise InputError(f"{name}: expected a {'integer' if integer else 'number'}, got {value!r}")
+    if isinstance(value, (bool, np.bool_, str, bytes)) or not np.isscalar(value):
+        raise InputError(f"{name}: expected {'an integer' if integer else 'a number'}, got {value!r}")
+    try:
+        as_float = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected {'an integer' if integer else 'a number'}, got {value!r}") from None
     if integer:
-        if not float(value).is_integer():
+        if not np.isfinite(as_float) or not as_float.is_integer():
             raise InputError(f"{name}: expected an integer, got {value!r}")
         value = int(value)
     else:

@@ -9,7 +9,7 @@ What it shows:
      sigmoid(cls)^(1 - beta) · iou^beta (beta 0.68, the Car value of ops.nms.DEFAULT_BETA), where
      "iou" is the (here: true) IoU with the object, standing in for the IoU branch's prediction;
      a PNG of the boxes before NMS, after NMS by class score and after NMS by the balanced score,
-     and the mean IoU of the kept boxes with their objects.
+     and, per object, the 3D IoU of its top-ranked kept box.
 
     python examples/05_rotated_iou_and_nms.py [--out ./out]
 """

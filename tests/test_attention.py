@@ -171,3 +171,14 @@ def test_bad_input():
     _, cache = cross_attention(x, None, *ws)
     with pytest.raises(ValueError, match="dout"):
         cross_attention_backward(np.zeros((3, 8)), cache)
+
+
+def test_overflow_and_empty_features_are_named():
+    rng = np.random.default_rng(10)
+    ws = [w for w in _weights(rng, 8).values()]
+    with pytest.raises(ValueError, match="inputs: finite inputs overflow float64"):
+        cross_attention(np.full((2, 3, 8), 1e300), None, *ws)
+    e0 = [np.zeros((0, 8)), np.zeros((0, 8)), np.zeros((0, 8)), np.zeros((0, 0)), np.zeros(0), np.zeros((0, 0)),
+          np.zeros(0)]
+    with pytest.raises(ValueError, match="E >= 1"):
+        cross_attention(np.zeros((2, 3, 0)), None, *e0)

@@ -38,6 +38,40 @@ def test_world_transform_worked_example_and_undo():
     assert A.apply_world_points(p[:0], prm).shape == (0, 9)
 
 
+def test_world_undo_float32_and_parameter_validation():
+    rng = np.random.default_rng(7)
+    p32 = (rng.normal(size=(500, 9)) * 30).astype(np.float32)
+    for prm in (A.WorldParams(0.3, False, 0.98), A.WorldParams(-0.7, True, 1.04), (0.2, 1.0, 1.01)):
+        out = A.apply_world_points(p32, prm)
+        back = A.undo_world_points(out, prm)
+        assert out.dtype == back.dtype == np.float32
+        np.testing.assert_array_equal(back[:, 3:], p32[:, 3:])
+        # float32: one rounding in apply and one in undo, a few ulp of the coordinate
+        np.testing.assert_allclose(back[:, :3], p32[:, :3], rtol=0, atol=4 * np.spacing(np.abs(p32[:, :3]).max()))
+    # upstream's aug_param as a plain [rot, flip, scale] sequence is accepted
+    np.testing.assert_array_equal(A.apply_world_points(p32, [0.2, 1.0, 1.01]),
+                                  A.apply_world_points(p32, A.WorldParams(0.2, True, 1.01)))
+    pts, box = np.ones((2, 4)), np.ones((1, 7))
+    for bad, msg in ((A.WorldParams(0.1, False, 0.0), "params.scale"), (A.WorldParams(0.1, False, -1.0), "params.scale"),
+                     (A.WorldParams(0.1, False, np.nan), "params.scale"), (A.WorldParams(np.inf, False, 1.0), "params.rotation"),
+                     ((0.1, 1.0), "params")):
+        for f, x in ((A.apply_world_points, pts), (A.undo_world_points, pts), (A.apply_world_boxes, box),
+                     (A.undo_world_boxes, box)):
+            with pytest.raises(ValueError, match=msg):
+                f(x, bad)
+    ok = A.WorldParams(0.1, False, 1.0)
+    with pytest.raises(ValueError, match="C >= 3"):
+        A.apply_world_points(np.ones((2, 2)), ok)
+    with pytest.raises(ValueError, match="7"):
+        A.apply_world_boxes(np.ones((2, 6)), ok)
+    with pytest.raises(ValueError, match="points"):
+        A.apply_world_points(np.ones((2, 4), np.int64), ok)
+    with pytest.raises(ValueError, match="rot_range"):
+        A.world_augment([pts], box, rng, rot_range=(0.0, np.nan))
+    with pytest.raises(ValueError, match="scale_range"):
+        A.world_augment([pts], box, rng, scale_range=(0.0, 1.0))
+
+
 def test_world_augment_synchronized_and_seeded():
     rng = np.random.default_rng(1)
     raw, pseudo, boxes = _scene(rng)

@@ -110,3 +110,24 @@ def test_bad_input():
         ball_query_stack(z, np.array([1]), z, np.array([2]), 1.0, 2)
     with pytest.raises(ValueError, match="new_xyz_batch_cnt"):
         ball_query_stack(z, np.array([2]), z, np.array([1, 1]), 1.0, 2)
+
+
+def test_same_for_any_thread_count():
+    # the kernel is a prange over centres: 1 and 2 numba threads give identical outputs
+    import numba
+
+    rng = np.random.default_rng(12)
+    xyz = rng.uniform(0, 3, size=(500, 3))
+    new_xyz = np.ascontiguousarray(xyz[::7])
+    old = numba.get_num_threads()
+    try:
+        results = []
+        for nt in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(nt)
+            results.append(ball_query(xyz, new_xyz, 0.4, 6)
+                           + ball_query_stack(xyz, np.array([200, 0, 300]), new_xyz, np.array([30, 10, 32]), 0.4, 6))
+    finally:
+        numba.set_num_threads(old)
+    for a, b in zip(*results):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(results[0][3][30:40], 0)  # stack batch 1 has no points: empty balls

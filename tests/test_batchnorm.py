@@ -185,3 +185,13 @@ def test_transposed_row_layout_is_bit_identical(monkeypatch, training):
     for a, b in zip(*results):
         np.testing.assert_array_equal(a, b)
         assert a.flags.c_contiguous
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_variance_overflow_is_refused_before_the_running_update(dtype):
+    big = np.finfo(dtype).max / 2
+    x = np.array([[big], [-big], [big]], dtype)
+    rm, rv = np.zeros(1, dtype), np.ones(1, dtype)
+    with pytest.raises(ValueError, match="x: the batch variance of channel 0 overflows"):
+        batch_norm(x, np.ones(1, dtype), np.zeros(1, dtype), rm, rv, training=True, momentum=0.1, eps=1e-5)
+    assert rm[0] == 0 and rv[0] == 1  # untouched

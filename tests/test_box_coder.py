@@ -77,3 +77,21 @@ def test_empty_dtype_and_bad_input(dtype):
         decode_boxes(bad, a)
     with pytest.raises(ValueError, match="dir_labels"):
         decode_direction(np.zeros(2, dtype), np.array([0, 2]))
+    neg = a.copy()
+    neg[1, 4] = -1.0
+    with pytest.raises(ValueError, match="boxes"):
+        encode_boxes(neg, a)
+    zero = a.copy()
+    zero[1, 4] = 0.0  # a zero size is clamped to 1e-5 before the log (upstream)
+    assert encode_boxes(zero, a)[1, 4] == pytest.approx(np.log(1e-5 / a[1, 4]), rel=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_decode_overflow_raises(dtype):
+    a = _anchors(np.random.default_rng(2), 2).astype(dtype)
+    enc = np.zeros((2, 7), dtype)
+    enc[1, 4] = 100.0 if dtype == np.float32 else 1000.0  # exp overflows the dtype
+    with pytest.raises(ValueError, match=r"encodings: decoding overflows at index \(1, 4\)"):
+        decode_boxes(enc, a)
+    enc[1, 4] = 80.0 if dtype == np.float32 else 700.0  # large but representable
+    assert np.isfinite(decode_boxes(enc, a)[0]).all()

@@ -264,3 +264,43 @@ def test_convert_command_without_torch(monkeypatch, tmp_path, capsys):
     monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` raises ImportError
     assert main(["convert-checkpoint", str(tmp_path / "a.pth"), str(tmp_path / "b.npz")]) == 2
     assert "needs torch" in capsys.readouterr().err
+
+
+def test_consistently_rewritten_header_fails_the_header_checksum(trained, tmp_path):
+    import json
+
+    _, _, _, path, _, _ = trained
+    for key, edit in (("iteration", lambda h: h.__setitem__("iteration", 999)),
+                      ("optimiser lr", lambda h: h["optimizer"]["adam"].__setitem__("lr", 5.0)),
+                      ("optimiser steps", lambda h: h["optimizer"]["adam"].__setitem__("steps", [1])),
+                      ("rng", lambda h: h["rng"]["state"].__setitem__("state", 1)),
+                      ("config", lambda h: h.__setitem__("config", {"name": "other"}))):
+        arrays = load_npz(path)
+        header = json.loads(arrays["header"].tobytes())
+        edit(header)
+        arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), np.uint8)
+        bad = tmp_path / "hdr.npz"
+        npz_mod.save_npz(str(bad), arrays)  # valid zip, valid CRCs, arrays untouched
+        q = _model(seed=3)
+        opt = AdamOneCycle(q, 20)
+        before = q.state_dict()
+        with pytest.raises(CheckpointError, match="header checksum mismatch"):
+            restore_checkpoint(str(bad), q, opt, np.random.default_rng(0))
+        assert opt.iteration == 0 and opt.adam.steps == {}, key
+        for k, v in before.items():
+            assert q[k].tobytes() == v.tobytes(), key
+
+
+def test_refused_optimiser_state_changes_nothing(trained):
+    import copy
+
+    p, opt, _, _, _, _ = trained
+    arrays, meta = opt.state_arrays(), opt.state_json()
+    for edit in (lambda m: m.pop("iteration"), lambda m: m["adam"].__setitem__("lr", "x"),
+                 lambda m: m["adam"].__setitem__("steps", [1]), lambda m: m.__setitem__("iteration", 10 ** 6)):
+        m = copy.deepcopy(meta)
+        edit(m)
+        fresh = AdamOneCycle(_model(seed=4), 20)
+        with pytest.raises(InputError, match="optimizer state"):
+            fresh.load_state(arrays, m)
+        assert fresh.iteration == 0 and fresh.adam.steps == {} and fresh.adam.exp_avg == {}

@@ -60,6 +60,24 @@ def test_training_frames_and_collate(tree):
     assert DS.collate([]) == {"batch_size": 0}
 
 
+def test_training_aug_param_undoes_the_world_augmentation(tree):
+    # ResVC's use of aug_param: undo the world transform, then the pseudo points project back to their
+    # own (u, v) pixel; only points moved by the local noise with their object (a minority) do not
+    from cmfiou_ref.data.augment import WorldParams, undo_world_points
+
+    ds = DS.KittiDataset(tree, "trainval", training=True, seed=5)
+    d = ds[1]
+    rot, flip, scale = d["aug_param"]
+    assert rot != 0.0 and scale != 1.0
+    back = undo_world_points(d["points_mm"], WorldParams(rot, bool(flip), scale))
+    uv, _ = d["calib"].lidar_to_img(back[:, :3].astype(np.float64))
+    err = np.abs(uv - d["points_mm"][:, 3:5]).max(axis=1)
+    assert (err < 0.01).mean() > 0.9
+    # without undoing, they do not land on their pixels
+    uv0, _ = d["calib"].lidar_to_img(d["points_mm"][:, :3].astype(np.float64))
+    assert (np.abs(uv0 - d["points_mm"][:, 3:5]).max(axis=1) < 0.01).mean() < 0.1
+
+
 def test_pseudo_sources_from_files(tree):
     assert main(["pseudo", "--data", str(tree), "--format", "both"]) == 0
     for src in ("velodyne_depth", "sfd"):

@@ -20,6 +20,10 @@ def test_demo_synthetic(tmp_path, capsys):
     bev = read_image(tmp_path / "bev.png")
     assert bev.shape == (704, 800, 3) and (bev == 255).all(axis=2).sum() > 1000  # white raw points
     assert (bev[..., 1] == 255).sum() > (bev == 255).all(axis=2).sum()  # green box edges too
+    # pseudo points: a distinct colour, many of them, visible (not near-black) on the background
+    from cmfiou_ref.commands.demo import PSEUDO_BEV_COLOUR
+    pseudo_px = (bev == PSEUDO_BEV_COLOUR).all(axis=2)
+    assert pseudo_px.sum() > 5000 and min(PSEUDO_BEV_COLOUR) < 255 and max(PSEUDO_BEV_COLOUR) == 255
     assert read_image(tmp_path / "depth.png").shape == (750, 1242, 3)
 
 

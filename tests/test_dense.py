@@ -391,3 +391,77 @@ def test_bit_identical_for_any_thread_count():
         numba.set_num_threads(old)
     for a, b in zip(one, two):
         assert_bit_identical(a, b)
+
+
+def test_concat_gradcheck():
+    # the backward splits dout; checked against central differences for every input (full Jacobian)
+    rng = np.random.default_rng(18)
+    inp = {"a": rng.standard_normal((2, 1, 3)), "b": rng.standard_normal((2, 2, 3)),
+           "c": rng.standard_normal((2, 3, 3))}
+
+    def fwd(d):
+        return {"out": D.concat([d["a"], d["b"], d["c"]], axis=1)[0]}
+
+    def bwd(d, g):
+        return dict(zip("abc", D.concat_backward(g["out"], D.concat([d["a"], d["b"], d["c"]], axis=1)[1])))
+
+    gradcheck(fwd, bwd, inp, ["a", "b", "c"], mode="full")
+
+
+def test_projection_gradchecks_on_realistic_sizes():
+    # v^T J u on upstream-sized tensors for the ops whose full Jacobian is only checked on tiny inputs
+    rng = np.random.default_rng(19)
+    grid = rng.standard_normal((1, 16, 20, 18))
+    grid[np.abs(grid) < 0.05] = 0.5  # relu: margin from the kink
+    fwd, bwd = _wrap(D.relu, D.relu_backward, ["x"], ["x"])
+    gradcheck(fwd, bwd, {"x": grid}, ["x"], mode="projection")
+    fwd, bwd = _wrap(D.zero_pad2d, D.zero_pad2d_backward, ["x"], ["x"], padding=1)
+    gradcheck(fwd, bwd, {"x": grid}, ["x"], mode="projection")
+    # (grid points x nsample x channels) as the RoI-grid pooling: max / mean over nsample
+    pts = rng.permutation(216 * 16 * 8).reshape(216, 16, 8) * 1e-3  # distinct values: no max ties
+    for op, op_b in ((D.max_pool, D.max_pool_backward), (D.mean_pool, D.mean_pool_backward)):
+        fwd, bwd = _wrap(op, op_b, ["x"], ["x"], axis=1)
+        gradcheck(fwd, bwd, {"x": pts}, ["x"], mode="projection")
+    fwd, bwd = _wrap(D.conv1x1, D.conv1x1_backward, ["x", "weight", "bias"], ["x", "weight", "bias"])
+    gradcheck(fwd, bwd, {"x": grid, "weight": rng.standard_normal((18, 16)), "bias": rng.standard_normal(18)},
+              ["x", "weight", "bias"], mode="projection")
+    feats = rng.standard_normal((160, 256))
+
+    def dfwd(d):
+        return {"out": D.dropout(d["x"], 0.01, np.random.default_rng(5))[0]}
+
+    def dbwd(d, g):
+        return {"x": D.dropout_backward(g["out"], D.dropout(d["x"], 0.01, np.random.default_rng(5))[1])}
+
+    gradcheck(dfwd, dbwd, {"x": feats}, ["x"], mode="projection")
+
+    def cfwd(d):
+        return {"out": D.concat([d["a"], d["b"]], axis=1)[0]}
+
+    def cbwd(d, g):
+        return dict(zip("ab", D.concat_backward(g["out"], D.concat([d["a"], d["b"]], axis=1)[1])))
+
+    gradcheck(cfwd, cbwd, {"a": feats, "b": rng.standard_normal((160, 256))}, ["a", "b"], mode="projection")
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_zero_size_through_the_gemm_paths(dtype):
+    # B = 0 and channels 0 through linear, conv1x1 and the 1x1 Conv2d / ConvTranspose2d (upstream deblock0)
+    cases = [(D.conv1x1, D.conv1x1_backward, (0, 3, 4), (2, 3)), (D.conv1x1, D.conv1x1_backward, (2, 0, 4), (2, 0)),
+             (D.conv2d, D.conv2d_backward, (0, 3, 4, 4), (2, 3, 1, 1)),
+             (D.conv_transpose2d, D.conv_transpose2d_backward, (0, 3, 4, 4), (3, 2, 1, 1)),
+             (D.linear, D.linear_backward, (4, 0), (2, 0)), (D.linear, D.linear_backward, (4, 2), (0, 2)),
+             (D.linear, D.linear_backward, (0, 3, 0), (2, 0))]
+    for op, op_b, xs, ws in cases:
+        out, cache = op(np.zeros(xs, dtype), np.ones(ws, dtype), None)
+        assert out.dtype == dtype and (out.size == 0 or np.all(out == 0)), (op.__name__, xs)
+        dx, dw, db = op_b(np.zeros(out.shape, dtype), cache)
+        assert dx.shape == xs and dw.shape == ws and db is None and np.all(dw == 0), (op.__name__, xs)
+
+
+def test_refusals_added_in_review():
+    with pytest.raises(ValueError, match="training"):
+        D.dropout(np.ones(3), 0.5, np.random.default_rng(0), training="no")
+    # torch allows stride <= output_padding < dilation; refused here, naming output_padding
+    with pytest.raises(ValueError, match="output_padding"):
+        D.conv_transpose2d(np.ones((1, 3, 4, 4)), np.ones((3, 2, 3, 3)), dilation=2, output_padding=1)

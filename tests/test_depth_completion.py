@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from cmfiou_ref.data import depth_completion as D
 from cmfiou_ref.data import synthetic as S
@@ -88,3 +90,27 @@ def test_depth_png_round_trip_and_errors(tmp_path):
     p.write_bytes(b"not a png")
     with pytest.raises(KittiFormatError, match="decodable"):
         D.read_depth_png(p)
+
+
+def _depth_png_bytes():
+    import cv2
+    ok, buf = cv2.imencode(".png", (np.arange(6 * 7) * 1531 % 65536).astype(np.uint16).reshape(6, 7))
+    return buf.tobytes()
+
+
+DEPTH_PNG = _depth_png_bytes()
+
+
+@settings(derandomize=True, max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(cut=st.integers(0, len(DEPTH_PNG)), pos=st.integers(0, len(DEPTH_PNG) - 1), byte=st.integers(0, 255))
+def test_fuzz_depth_png_corrupted(tmp_path, cut, pos, byte):
+    data = bytearray(DEPTH_PNG)
+    data[pos] = byte
+    p = tmp_path / "d.png"
+    p.write_bytes(bytes(data[:cut]))
+    try:
+        d = D.read_depth_png(p, expected_shape=(6, 7))
+    except KittiFormatError as e:
+        assert str(e).startswith(str(p) + ":0:")
+    else:
+        assert d.shape == (6, 7) and d.dtype == np.float32 and np.isfinite(d).all() and (d >= 0).all()

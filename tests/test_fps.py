@@ -160,3 +160,26 @@ def test_segmented_empty_and_bad_input():
         furthest_point_sample_segmented(xyz, np.array([0, 4]), 2, rng, small_rule="x")
     with pytest.raises(ValueError, match="xyz"):
         furthest_point_sample_segmented(np.full((4, 3), np.nan), np.array([0, 4]), 2, rng)
+
+
+def test_segmented_same_for_any_thread_count():
+    # the segmented kernel is a prange over sets: 1 and 2 numba threads give identical indices
+    import numba
+
+    rng = np.random.default_rng(11)
+    xyz = rng.uniform(0, 5, size=(600, 3))
+    offsets = np.concatenate([[0], np.sort(rng.integers(0, 600, size=23)), [600]])
+    old = numba.get_num_threads()
+    try:
+        results = []
+        for nt in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(nt)
+            results.append(furthest_point_sample_segmented(xyz, offsets, 8, np.random.default_rng(4)))
+    finally:
+        numba.set_num_threads(old)
+    for a, b in zip(*results):
+        np.testing.assert_array_equal(a, b)
+    idx, count = results[0]
+    for r in np.flatnonzero(count >= 8):  # the FPS rows equal the single-set op on each set
+        s = slice(offsets[r], offsets[r + 1])
+        np.testing.assert_array_equal(idx[r], furthest_point_sample(xyz[s], 8) + offsets[r])

@@ -51,9 +51,23 @@ def test_dtype_stable_and_empty(dtype):
     assert out.shape == (2, 0, 3)
 
 
+def test_one_point():
+    out, cache = group_points(np.array([[2.0, -3.0]]), np.zeros((2, 3), np.int64))
+    np.testing.assert_array_equal(out, np.broadcast_to([2.0, -3.0], (2, 3, 2)))
+    dout = np.arange(12.0).reshape(2, 3, 2)
+    np.testing.assert_array_equal(group_points_backward(dout, cache), [[30.0, 36.0]])  # all six slots
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match="features"):
         group_points(np.array([[np.nan, 1.0]]), np.zeros((1, 1), np.int64))
+    with pytest.raises(ValueError, match="features"):
+        group_points(np.array([[1.0, -np.inf]]), np.zeros((1, 1), np.int64))
+    with pytest.raises(ValueError, match="idx"):
+        group_points(np.zeros((3, 2)), np.array([[1.0]]))
+    _, cache = group_points(np.zeros((3, 2)), np.array([[0]]))
+    with pytest.raises(ValueError, match="dout"):
+        group_points_backward(np.array([[[np.nan, 0.0]]]), cache)
     with pytest.raises(ValueError, match="idx"):
         group_points(np.zeros((3, 2)), np.array([[3]]))
     with pytest.raises(ValueError, match="idx"):

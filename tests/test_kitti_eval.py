@@ -233,3 +233,90 @@ def test_van_detection_on_car_gt_is_a_miss_not_a_false_positive():
     res = evaluate(gts, dts, ["Car"])
     # recall stops at 0.5 with precision 1: R40 positions 1..20 -> 20/40 = 50
     assert res.ap[("Car", "3d", "standard", "moderate", "R40")] == pytest.approx(50.0)
+
+
+def test_aos_rule_first_detection_found():
+    # OpenPCDet's rule: AOS only if the first detection found has alpha != -10 (frame 0 has none here)
+    gts, dts = _many(50, lambda i: frame([CAR], scores=[0.9 - i / 100]))
+    dts[0] = FrameAnnos.empty()
+    dts[1].alpha[0] = -10.0  # the first detection found: no AOS at all
+    res = evaluate(gts, dts, ["Car"])
+    assert not res.compute_aos and "aos" not in format_summary(res)
+    assert res.ap[("Car", "aos", "standard", "moderate", "R40")] == 0.0
+    assert res.ap[("Car", "bbox", "standard", "moderate", "R40")] > 90.0
+    # a valid first alpha and -10 further on: AOS is computed, the -10 alphas included (OpenPCDet)
+    gts, dts = _many(50, lambda i: frame([CAR], scores=[0.9 - i / 100]))
+    dts[5].alpha[0] = -10.0
+    res = evaluate(gts, dts, ["Car"])
+    assert res.compute_aos and "aos  AP:" in format_summary(res)
+    assert 90.0 < res.ap[("Car", "aos", "standard", "moderate", "R40")] < 100.0
+
+
+def test_aos_hand_computed():
+    # every detection's alpha off by pi/2: similarity (1 + cos(pi/2)) / 2 = 0.5 at precision 1 -> AOS 50
+    def det(i):
+        f = frame([CAR], scores=[1.0 - i / 100])
+        f.alpha[0] += np.pi / 2
+        return f
+    res = evaluate(*_many(80, det), ["Car"])
+    for kind in ("R11", "R40"):
+        assert res.ap[("Car", "aos", "standard", "easy", kind)] == pytest.approx(50.0, abs=1e-9)
+        assert res.ap[("Car", "bbox", "standard", "easy", kind)] == pytest.approx(100.0, abs=1e-9)
+
+
+def test_distance_bins_ignore_gt_and_detections_outside():
+    near = ("Car", (100, 100, 200, 160), (0.0, 1.6, 5.0), (4.0, 1.5, 1.6), 0.3)
+    far = ("Car", (400, 100, 460, 150), (0.0, 1.6, 20.0), (4.0, 1.5, 1.6), 0.3)
+    fp = ("Car", (700, 100, 760, 150), (3.0, 1.6, 25.0), (4.0, 1.5, 1.6), 0.3)
+    n = 50
+    gts = [frame([near, far]) for _ in range(n)]
+    dts = [frame([near, fp], scores=[0.5, 0.9]) for _ in range(n)]  # the far car is always missed
+    key = ("Car", "3d", "standard", "moderate", "R40")
+    # 0-10 m: the far GT and the FP at 25 m are outside (ignored): a perfect detector
+    assert evaluate(gts, dts, ["Car"], distance_bin=(0.0, 10.0)).ap[key] == pytest.approx(100.0)
+    # 10-40 m: the far GT is valid and missed, the FP counts, the near detection is ignored
+    assert evaluate(gts, dts, ["Car"], distance_bin=(10.0, 40.0)).ap[key] == 0.0
+    # all distances: recall 0.5 at most (R40 positions 1..20), below the FPs' score -> precision 0.5
+    assert evaluate(gts, dts, ["Car"]).ap[key] == pytest.approx(20 * 0.5 / 40 * 100, abs=1e-9)
+
+
+def test_evaluate_validates_frames():
+    gts, dts = _many(3, lambda i: frame([CAR], scores=[0.5]))
+    dts[1].score[0] = np.nan
+    with pytest.raises(ValueError, match=r"dt_frames\[1\]\.score"):
+        evaluate(gts, dts)
+    gts, dts = _many(3, lambda i: frame([CAR], scores=[0.5]))
+    gts[2].bbox = gts[2].bbox[:, :3]
+    with pytest.raises(ValueError, match=r"gt_frames\[2\]\.bbox: expected shape \(1, 4\)"):
+        evaluate(gts, dts)
+    gts, dts = _many(3, lambda i: frame([CAR], scores=[0.5]))
+    dts[0].alpha = dts[0].alpha[:0]
+    with pytest.raises(ValueError, match=r"dt_frames\[0\]\.alpha"):
+        evaluate(gts, dts)
+    # no frames at all: every AP is 0
+    res = evaluate([], [])
+    assert len(res.ap) == 3 * 4 * 2 * 3 * 2 and all(v == 0.0 for v in res.ap.values())
+
+
+def test_cli_no_frames_or_no_classes_is_an_error(tmp_path, capsys):
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "pred").mkdir()
+    args = ["eval", "--gt-dir", str(tmp_path / "gt"), "--pred-dir", str(tmp_path / "pred"), "--out", str(tmp_path / "r.json")]
+    assert main(args) == 2 and "no frames" in capsys.readouterr().err
+    (tmp_path / "gt" / "000000.txt").write_text("Car 0 0 0 1 2 3 50 1.5 1.6 4 0 1.6 20\n")
+    assert main(args + ["--classes", ","]) == 2 and "--classes" in capsys.readouterr().err
+
+
+def test_person_sitting_is_the_pedestrian_neighbour():
+    ped = ("Pedestrian", (100, 100, 130, 180), (0.0, 1.6, 15.0), (0.8, 1.73, 0.6), 0.3)
+    sit = ("Person_sitting", (300, 100, 330, 160), (4.0, 1.6, 15.0), (0.8, 1.2, 0.6), 0.3)
+    on_sit = ("Pedestrian",) + sit[1:]
+    n = 50
+    gts = [frame([ped, sit]) for _ in range(n)]
+    dts = [frame([ped, on_sit], scores=[0.5, 0.9]) for _ in range(n)]
+    key = ("Pedestrian", "3d", "standard", "moderate", "R40")
+    assert evaluate(gts, dts, ["Pedestrian"]).ap[key] == pytest.approx(100.0)
+    # Cyclist has no neighbour: a Cyclist detection on a Person_sitting GT is a false positive
+    gts = [frame([("Cyclist",) + ped[1:], sit]) for _ in range(n)]
+    dts = [frame([("Cyclist",) + ped[1:], ("Cyclist",) + sit[1:]], scores=[0.5, 0.9]) for _ in range(n)]
+    assert evaluate(gts, dts, ["Cyclist"]).ap[("Cyclist", "3d", "standard", "moderate", "R40")] < 60.0

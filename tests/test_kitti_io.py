@@ -125,6 +125,40 @@ def test_image_round_trip_and_errors(tmp_path):
         kitti.read_image(p)
 
 
+def _png_with_header(width, height):
+    """A PNG whose (valid, CRC-correct) IHDR claims width x height 8-bit RGB, with almost no data."""
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"\x00" * 10)) + chunk(b"IEND", b""))
+
+
+def test_image_header_beyond_opencv_pixel_limit_is_a_named_error(tmp_path):
+    # OpenCV raises cv2.error (not a ValueError) for headers over CV_IO_MAX_IMAGE_PIXELS
+    from cmfiou_ref.data.depth_completion import read_depth_png
+
+    p = tmp_path / "huge.png"
+    p.write_bytes(_png_with_header(100000, 100000))
+    with pytest.raises(KittiFormatError, match="not a decodable image") as e:
+        kitti.read_image(p)
+    assert str(e.value).startswith(f"{p}:0:")
+    with pytest.raises(KittiFormatError, match="not a decodable image"):
+        read_depth_png(p)
+
+
+def test_velodyne_num_features_validated(tmp_path):
+    p = tmp_path / "v.bin"
+    kitti.write_velodyne(p, np.ones((2, 4), np.float32))
+    for bad in (0, -4, 2.5, True):
+        with pytest.raises(ValueError, match="num_features"):
+            kitti.read_velodyne(p, num_features=bad)
+    assert kitti.read_velodyne(p, num_features=8).shape == (1, 8)
+
+
 def test_split_files(tmp_path):
     p = tmp_path / "train.txt"
     kitti.write_split(p, [0, 3, "000007"])
@@ -195,3 +229,16 @@ def test_fuzz_image_corrupted(tmp_path, cut, pos, byte):
         assert str(e).startswith(str(p) + ":0:")
     else:
         assert img.shape == (8, 9, 3) and img.dtype == np.uint8
+
+
+@FUZZ
+@given(data=st.binary(max_size=200))
+def test_fuzz_split_random_bytes(tmp_path, data):
+    p = tmp_path / "s.txt"
+    p.write_bytes(data)
+    try:
+        ids = kitti.read_split(p)
+    except KittiFormatError as e:
+        assert str(e).startswith(str(p) + ":")
+    else:
+        assert all(i.isdigit() for i in ids)

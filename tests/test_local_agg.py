@@ -149,6 +149,13 @@ def test_bad_input():
         local_aggregate(f, np.zeros((3, 2), np.int64), taps_dense(3))
     with pytest.raises(ValueError, match="cells"):
         local_aggregate(f, np.full((2, 2), 2 ** 41), taps_dense(3))
+    # checked before the int64 cast: uint64 2**63 would wrap to -2**63, whose np.abs is negative
+    with pytest.raises(ValueError, match="cells"):
+        local_aggregate(f, np.full((2, 2), 2 ** 63, np.uint64), taps_dense(3))
+    with pytest.raises(ValueError, match="cells"):
+        local_aggregate(f, np.full((2, 2), np.iinfo(np.int64).min), taps_dense(3))
+    with pytest.raises(ValueError, match="taps"):
+        local_aggregate(f, c, np.full((1, 2), np.iinfo(np.int64).min))
     with pytest.raises(ValueError, match="taps"):
         local_aggregate(f, c, np.zeros((3, 3), np.int64))
     with pytest.raises(ValueError, match="taps"):

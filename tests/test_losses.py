@@ -177,3 +177,27 @@ def test_empty_dtype_bad(dtype):
         L.softmax_cross_entropy(x, np.array([0, 7]))
     with pytest.raises(ValueError, match="box_cls_labels"):
         L.rpn_cls_loss(np.zeros((1, 2, 3), dtype), np.array([[0, 4]]))
+
+
+def test_rcnn_reductions_gradcheck():
+    # the RCNN reductions (mean over valid labels, / max(n_fg, 1), mean over fg) with their backward
+    rng = np.random.default_rng(7)
+    soft = np.array([1.0, 0.0, 0.4, -1.0, 0.7])
+    mask = np.array([1, 0, 1, 0, 1])
+    logit = rng.normal(0, 1, 5)
+    r = rng.normal(0, 1, (5, 7))
+    rt = r + rng.choice([-1, 1], (5, 7)) * rng.uniform(0.3, 1.0, (5, 7))  # away from the beta kink
+    gb = _boxes(rng, 5)
+    pb = gb + rng.normal(0, 0.3, (5, 7)) * np.array([1, 1, 1, 0.2, 0.2, 0.2, 1])
+    cases = (
+        (lambda x: L.rcnn_cls_loss(x, soft, weight=1.5), L.rcnn_cls_loss_backward, logit),
+        (lambda x: L.rcnn_reg_loss(x, rt, mask, weight=0.7), L.rcnn_reg_loss_backward, r),
+        (lambda x: L.rcnn_corner_loss(x, gb, mask, weight=1.3), L.rcnn_corner_loss_backward, pb),
+    )
+    for f, b, x0 in cases:
+        fwd = lambda inp, f=f: {"out": np.array(f(inp["x"])[0])}
+        bwd = lambda inp, g, f=f, b=b: {"x": b(float(g["out"]), f(inp["x"])[1])}
+        gradcheck(fwd, bwd, {"x": x0}, ["x"], mode="full")
+        # backward linear in the scalar upstream gradient
+        _, c = f(x0)
+        np.testing.assert_allclose(b(-2.5, c), -2.5 * b(1.0, c), rtol=1e-14, atol=1e-15)

@@ -39,17 +39,31 @@ def test_keys_share_rulebooks_and_inverse_restores_sites():
     up, _ = sp.inverse_conv(down, rng.standard_normal((3, 3, 3, 3, 4)), indice_key="sp2")
     np.testing.assert_array_equal(up.indices, x.indices)
     assert up.spatial_shape == x.spatial_shape and up.features.shape == (20, 3)
+    with pytest.raises(ValueError, match="indice_key: 'sp2' already holds"):  # spconv: reuse is subm-only
+        sp.sparse_conv(y, rng.standard_normal((4, 3, 3, 3, 4)), stride=2, padding=1, indice_key="sp2")
+    with pytest.raises(ValueError, match="indice_key: 'subm1' already holds"):
+        sp.sparse_conv(y, rng.standard_normal((4, 3, 3, 3, 4)), stride=2, padding=1, indice_key="subm1")
+    assert x.indice_dict["subm1"] is rb and x.indice_dict["sp2"].kind == "conv"
+    with pytest.raises(ValueError, match="spatial_shape"):  # same sites, another grid
+        sp.subm_conv(sp.SparseTensor(x.features, x.indices, (6, 6, 6), 2, x.indice_dict), w, indice_key="subm1")
     with pytest.raises(ValueError, match="indice_key"):
         sp.inverse_conv(down, rng.standard_normal((3, 3, 3, 3, 4)), indice_key="nope")
     with pytest.raises(ValueError, match="indice_key"):
         sp.inverse_conv(down, rng.standard_normal((3, 3, 3, 3, 4)), indice_key="subm1")
-    with pytest.raises(ValueError, match="sites differ"):
-        # up sits on the fine sites, not on the coarse output sites of "sp2"
+    with pytest.raises(ValueError, match="spatial_shape"):
+        # up sits on the fine grid, not on the coarse output grid of "sp2"
         sp.inverse_conv(up.replace_feature(np.zeros((20, 4))), rng.standard_normal((3, 3, 3, 3, 4)), indice_key="sp2")
+    with pytest.raises(ValueError, match="sites differ"):
+        # the coarse sites of "sp2" in another order
+        shuffled = sp.SparseTensor(down.features[::-1], down.indices[::-1], down.spatial_shape, 2, down.indice_dict)
+        sp.inverse_conv(shuffled, rng.standard_normal((3, 3, 3, 3, 4)), indice_key="sp2")
     with pytest.raises(ValueError, match="indice_key"):
         sp.subm_conv(down, rng.standard_normal((4, 3, 3, 3, 4)), indice_key="sp2")
-    with pytest.raises(ValueError, match="sites differ"):
+    with pytest.raises(ValueError, match="spatial_shape"):  # the coarse grid, not subm1's
         sp.subm_conv(down, rng.standard_normal((4, 3, 3, 3, 4)), indice_key="subm1")
+    with pytest.raises(ValueError, match="sites differ"):  # subm1's grid, its sites in another order
+        sp.subm_conv(sp.SparseTensor(x.features[::-1], x.indices[::-1], x.spatial_shape, 2, x.indice_dict), w,
+                     indice_key="subm1")
     with pytest.raises(ValueError, match="weight"):
         sp.subm_conv(x, rng.standard_normal((4, 3, 3, 3)))
 
@@ -76,11 +90,53 @@ def test_add_to_dense_height_compression_worked_example():
     np.testing.assert_array_equal(gd.reshape(bev.shape), g)
     np.testing.assert_array_equal(sp.to_dense_backward(gd, dcache), [[gd[0, 0, 1, 0, 1], gd[0, 1, 1, 0, 1]],
                                                                      [gd[1, 0, 0, 1, 0], gd[1, 1, 0, 1, 0]]])
+    with pytest.raises(ValueError, match="dout"):
+        sp.to_dense_backward(gd.astype(np.float32), dcache)
     other = sp.SparseTensor(np.zeros((2, 2)), idx[::-1].copy(), (2, 2, 2), 2)
     with pytest.raises(ValueError, match="b"):
         sp.add(a, other)
     with pytest.raises(ValueError, match="b"):
         sp.add(a, sp.SparseTensor(np.zeros((2, 2)), idx, (2, 2, 3), 2))
+
+
+def test_height_compression_channel_is_c_times_D_plus_z():
+    # C = 3 channels, D = 2 heights (C != D, so c * D + z differs from z * C + c and from c * C + z)
+    B, C, D, H, W = 2, 3, 2, 4, 5
+    dense = np.random.default_rng(4).standard_normal((B, C, D, H, W))
+    bev, cache = sp.height_compression(dense)
+    assert bev.shape == (B, C * D, H, W)
+    for c in range(C):
+        for z in range(D):
+            np.testing.assert_array_equal(bev[:, c * D + z], dense[:, c, z])
+    g = np.random.default_rng(5).standard_normal(bev.shape)
+    gd = sp.height_compression_backward(g, cache)
+    for c in range(C):
+        for z in range(D):
+            np.testing.assert_array_equal(gd[:, c, z], g[:, c * D + z])
+    with pytest.raises(ValueError, match="dense"):
+        sp.height_compression(dense[0])
+
+
+def test_batch_norm_defaults_and_eval_use_running_statistics():
+    import inspect
+
+    params = inspect.signature(sp.batch_norm).parameters
+    assert params["eps"].default == 1e-3 and params["momentum"].default == 0.01  # OpenPCDet's BatchNorm1d
+    rng = np.random.default_rng(6)
+    x = _tensor(rng, c=3)
+    g, b = 1 + 0.1 * rng.standard_normal(3), 0.1 * rng.standard_normal(3)
+    rm, rv = rng.standard_normal(3), 1 + rng.random(3)
+    rm0, rv0 = rm.copy(), rv.copy()
+    y, cache = sp.batch_norm(x, g, b, rm, rv, training=False)
+    np.testing.assert_allclose(y.features, g * (x.features - rm0) / np.sqrt(rv0 + 1e-3) + b, rtol=1e-13, atol=1e-13)
+    np.testing.assert_array_equal(rm, rm0)  # eval leaves the running statistics alone
+    np.testing.assert_array_equal(rv, rv0)
+    assert y.indices is x.indices
+    dx, _, _ = sp.batch_norm_backward(np.ones((20, 3)), cache)
+    np.testing.assert_allclose(dx, np.broadcast_to(g / np.sqrt(rv0 + 1e-3), (20, 3)), rtol=1e-13)
+    one = sp.SparseTensor(np.ones((1, 3)), x.indices[:1], x.spatial_shape, 2)
+    with pytest.raises(ValueError, match="x"):  # torch: "Expected more than 1 value per channel"
+        sp.batch_norm(one, g, b, rm, rv, training=True)
 
 
 def test_batch_norm_and_relu_follow_the_ops():

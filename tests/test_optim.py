@@ -264,3 +264,41 @@ def test_zero_size_parameter():
     q = Params()
     q.add("empty.weight", np.zeros((0,)))
     assert clip_grad_norm(q, 10.0) == 0.0
+
+
+def test_skip_reproduces_upstreams_unoptimised_in_proj():
+    from cmfiou_ref.train.optim import upstream_unoptimised
+
+    def model():
+        p = _params()
+        att = p.scope("roi_head.cross_attention_layer_og.att")
+        att.add("in_proj_weight", np.full((6, 2), 0.5))
+        att.add("in_proj_bias", np.zeros(6))
+        att.add("out_proj.weight", np.full((2, 2), 0.5))
+        return p
+
+    p, q = model(), model()
+    skip = upstream_unoptimised(p)
+    assert skip == ["roi_head.cross_attention_layer_og.att.in_proj_weight",
+                    "roi_head.cross_attention_layer_og.att.in_proj_bias"]
+    a = AdamOneCycle.from_config(p, CFG, 6, skip=skip)
+    b = AdamOneCycle.from_config(q, CFG, 6)
+    infos = _train(a, p, np.random.default_rng(3), 4)
+    infos_b = _train(b, q, np.random.default_rng(3), 4)
+    for k in skip:
+        np.testing.assert_array_equal(p[k], model()[k])  # neither decayed nor stepped
+        assert k not in a.adam.steps and not np.array_equal(q[k], model()[k])
+    # the skipped gradients still count in the clipping norm (torch clips over model.parameters())
+    assert [i["grad_norm"] for i in infos] == [i["grad_norm"] for i in infos_b]
+    for k in p:
+        if k not in skip:
+            np.testing.assert_array_equal(p[k], q[k])
+    # the skip list travels with the optimiser state
+    meta = json.loads(json.dumps(a.state_json()))
+    fresh = AdamOneCycle(model(), 6)
+    fresh.load_state(a.state_arrays(), meta)
+    assert fresh.adam.skip == frozenset(skip)
+    with pytest.raises(InputError, match="skip"):
+        Adam(p, skip=["conv.1.running_mean"])
+    with pytest.raises(InputError, match="skip"):
+        Adam(p, skip="conv.0.weight")

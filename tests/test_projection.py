@@ -144,6 +144,9 @@ def test_fov_mask_inequalities():
         fov_mask(uv, depth, (H,))
     with pytest.raises(ValueError, match="image_shape"):
         fov_mask(uv, depth, (0, W))
+    for bad in (("375", "1242"), (None, W), (H, np.inf), (H, 1.5), (True, W), "ab"):
+        with pytest.raises(ValueError, match="image_shape"):
+            fov_mask(uv, depth, bad)
     with pytest.raises(ValueError, match="depth"):
         fov_mask(uv, np.full(10, np.nan), (H, W))
     with pytest.raises(ValueError, match="depth"):

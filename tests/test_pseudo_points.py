@@ -118,8 +118,32 @@ def test_velodyne_depth_round_trip_and_errors(tmp_path):
     good = tmp_path / "g.npy"
     PP.write_velodyne_depth(good, raw, ps)
     p.write_bytes(good.read_bytes()[:-5])
-    with pytest.raises(KittiFormatError):
+    with pytest.raises(KittiFormatError, match=f"^{p}:0: header declares"):
         PP.read_velodyne_depth(p)
+    p.write_bytes(good.read_bytes() + b"\x00\x00")  # trailing bytes are not silently ignored
+    with pytest.raises(KittiFormatError, match="the file holds 34"):
+        PP.read_velodyne_depth(p)
+    # a header declaring 10^12 rows: refused from the file size, no allocation attempted
+    head = good.read_bytes()
+    big = head.replace(b"(2, 8), }" + b" " * 9, b"(9999999999, 8), }")
+    assert len(big) == len(head)
+    p.write_bytes(big)
+    with pytest.raises(KittiFormatError, match="header declares float16 \\(9999999999, 8\\)"):
+        PP.read_velodyne_depth(p)
+
+
+def test_discard_arguments_are_validated():
+    pts = np.ones((10, 9))
+    rng = np.random.default_rng(0)
+    for bad in (-0.1, 1.5, np.nan):
+        with pytest.raises(ValueError, match="rate"):
+            PP.random_discard(pts, bad, rng)
+        with pytest.raises(ValueError, match="rate"):
+            PP.bin_discard(pts, rng, rate=bad)
+    with pytest.raises(ValueError, match="bin_num"):
+        PP.bin_discard(pts, rng, bin_num=0)
+    with pytest.raises(ValueError, match="max_dis"):
+        PP.bin_discard(pts, rng, max_dis=0.0)
 
 
 def test_sfd_round_trip_and_truncation(tmp_path):

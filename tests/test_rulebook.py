@@ -178,6 +178,17 @@ def test_bad_input():
         check_sites(np.array([[0.0, 0, 0, 0]]), (3, 3, 3), 1)
     with pytest.raises(ValueError, match="spatial_shape"):
         check_sites(np.zeros((0, 2), np.int32), (3,), 1)
+    for bad in (3, "abc", ((3, 3), (3, 3)), ("a", 3, 3)):
+        with pytest.raises(ValueError, match="spatial_shape"):
+            build_rulebook(np.zeros((1, 4), np.int32), bad, 1, 3, subm=True)
+    # sites are stored as int32: a grid axis beyond int32 would wrap silently, so it is rejected
+    with pytest.raises(ValueError, match="spatial_shape: expected sizes <= 2147483647"):
+        check_sites(np.array([[0, 0, 0, 2 ** 32 + 1]], np.int64), (3, 3, 2 ** 33), 1)
+    with pytest.raises(ValueError, match="batch_size"):
+        check_sites(np.zeros((0, 4), np.int64), (3, 3, 3), 2 ** 31)
+    # bounds are checked in the caller's dtype: a uint64 above 2**63 is reported, not wrapped negative
+    with pytest.raises(ValueError, match=r"indices: column 1 .* got values in \[9223372036854775808"):
+        check_sites(np.array([[0, 2 ** 63, 0, 0]], np.uint64), (3, 3, 3), 1)
     with pytest.raises(ValueError, match="kernel_size"):
         build_rulebook(np.zeros((1, 4), np.int32), (3, 3, 3), 1, 2, subm=True)
     with pytest.raises(ValueError, match="stride"):

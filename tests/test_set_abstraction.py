@@ -197,6 +197,16 @@ def test_bad_input():
         set_abstraction(inp["xyz"], bad, inp["new_xyz"], RADIUS, 3, mlp)
     with pytest.raises(ValueError, match="new_xyz"):
         set_abstraction(inp["xyz"], inp["features"], np.full((1, 3), np.inf), RADIUS, 3, mlp)
+    bad_xyz = inp["xyz"].copy()
+    bad_xyz[2, 0] = -np.inf
+    with pytest.raises(ValueError, match="xyz"):
+        set_abstraction(bad_xyz, inp["features"], inp["new_xyz"], RADIUS, 3, mlp)
+    with pytest.raises(ValueError, match="radius"):
+        set_abstraction(inp["xyz"], inp["features"], inp["new_xyz"], np.nan, 3, mlp)
+    with pytest.raises(ValueError, match="mlp"):
+        set_abstraction(inp["xyz"], inp["features"], inp["new_xyz"], RADIUS, 3, None)
+    with pytest.raises(ValueError, match=r"mlp\[0\]"):
+        set_abstraction(inp["xyz"], inp["features"], inp["new_xyz"], RADIUS, 3, [mlp[0][0]])
     with pytest.raises(ValueError, match=r"mlp\[1\]"):
         set_abstraction(inp["xyz"], inp["features"], inp["new_xyz"], RADIUS, 3, [mlp[0], (np.zeros((2, 3)), None)])
     with pytest.raises(ValueError, match=r"mlp\[0\]"):

@@ -67,6 +67,10 @@ def test_fast_equals_naive(kind, ci, co):
         ref, ref_cache = sparse_conv(x, w, rb, b, naive=True)
         assert out.dtype == dtype and out.shape == (rb.out_indices.shape[0], co)
         np.testing.assert_allclose(out, ref, rtol=0, atol=tol)
+        if ci < 16 and dtype == np.float64:
+            # the fused loop sums each pair's dot product over ci, then adds it to the output row in
+            # offset order, exactly as the twin does: bit-identical (pins the rounding structure)
+            np.testing.assert_array_equal(out, ref)
         dout = rng.standard_normal(out.shape).astype(dtype)
         for g, r in zip(sparse_conv_backward(dout, cache), sparse_conv_backward(dout, ref_cache, naive=True)):
             assert g.dtype == dtype
@@ -145,17 +149,32 @@ def test_empty_and_dtype_stable(dtype):
 
 
 def test_batch_of_two_with_the_same_coordinates():
-    idx = np.array([[0, 1, 1, 1], [0, 1, 1, 2], [1, 1, 1, 1], [1, 1, 1, 2]], np.int32)
+    # both batches hold the same 12 coordinates (different features): each batch's rows equal the
+    # result of that batch alone (batch of one), for subm, strided conv and the inverse of that conv
     rng = np.random.default_rng(1)
-    x = rng.standard_normal((4, 2))
+    shape = (4, 5, 4)
+    one = _sites(rng, shape, 12, batch_size=1)
+    idx = np.concatenate([one, one + np.array([1, 0, 0, 0], np.int32)])
+    x = rng.standard_normal((24, 2))
     w = rng.standard_normal((3, 3, 3, 3, 2))
-    rb = build_rulebook(idx, (3, 3, 3), 2, 3, subm=True)
-    out, _ = sparse_conv(x, w, rb)
-    # batch 1 alone, computed as a batch of one
-    rb1 = build_rulebook(idx[2:] * [0, 1, 1, 1], (3, 3, 3), 1, 3, subm=True)
-    np.testing.assert_allclose(out[2:], sparse_conv(x[2:], w, rb1)[0], rtol=0, atol=1e-14)
-    rb1 = build_rulebook(idx[:2], (3, 3, 3), 1, 3, subm=True)
-    np.testing.assert_allclose(out[:2], sparse_conv(x[:2], w, rb1)[0], rtol=0, atol=1e-14)
+    w_inv = rng.standard_normal((2, 3, 3, 3, 3))
+    for subm in (True, False):
+        rb = build_rulebook(idx, shape, 2, 3, subm=subm, stride=1 if subm else 2, padding=1)
+        out, _ = sparse_conv(x, w, rb)
+        irb = None if subm else inverse_rulebook(rb)
+        back = None if subm else sparse_conv(out, w_inv, irb)[0]
+        for b in (0, 1):
+            rows = slice(12 * b, 12 * (b + 1))
+            rb1 = build_rulebook(one, shape, 1, 3, subm=subm, stride=1 if subm else 2, padding=1)
+            out1, _ = sparse_conv(x[rows], w, rb1)
+            mine = rb.out_indices[:, 0] == b
+            # same coarse sites in the same relative order, batch column aside
+            np.testing.assert_array_equal(rb.out_indices[mine, 1:], rb1.out_indices[:, 1:])
+            np.testing.assert_allclose(out[mine], out1, rtol=0, atol=1e-14)
+            if not subm:
+                np.testing.assert_array_equal(irb.out_indices, idx)
+                back1, _ = sparse_conv(out1, w_inv, inverse_rulebook(rb1))
+                np.testing.assert_allclose(back[rows], back1, rtol=0, atol=1e-14)
 
 
 def test_bad_input():

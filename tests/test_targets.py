@@ -1,6 +1,7 @@
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from cmfiou_ref.models.targets import (SAMPLING_CONFIG, SamplingStage, anchor_class_ids, assign_anchor_targets,
                                        boxes3d_nearest_bev_iou, generate_anchors, generate_proposals,
@@ -144,6 +145,9 @@ def test_proposals_counts_and_uniform_histogram():
     for j, (lo, hi) in enumerate(st.intervals):
         h = np.histogram(p.ious[p.interval == j], bins=4, range=(lo, hi))[0]
         np.testing.assert_array_equal(h, 9)
+        # and near uniform at a finer scale too (statistical, fixed seed): Kolmogorov-Smirnov against
+        # U[lo, hi) keeps p > 0.05 (measured 0.95 / 0.86 / 0.63; with sub_bins 1 the top interval gives 1e-5)
+        assert stats.kstest((p.ious[p.interval == j] - lo) / (hi - lo), "uniform").pvalue > 0.05
     # the upstream rule (sub_bins 1, one round): the interval counts of the final draw of 100 are near
     # uniform over the 4 stage-0 intervals (chi-square against uniform, 3 dof, p > 0.001 -> < 16.3)
     p0 = generate_proposals(np.random.default_rng(5), np.concatenate([GTS, GTS + [0, 20, 0, 0, 0, 0, 0]]),
@@ -176,3 +180,57 @@ def test_iou_branch_rois():
     iou = boxes_iou3d(out.rois, GTS)
     same = out.roi_labels[:, None] == np.array([1, 2, 3])[None, :]
     np.testing.assert_allclose(np.where(same, iou, 0).max(1), out.iou_targets, atol=1e-12)
+
+
+def test_nearest_bev_snaps_at_quarter_turn_like_upstream():
+    # upstream keeps [dx, dy] only for |limit_period(r)| < π/4; at exactly π/4 the sides are swapped
+    a = np.array([[0.0, 0, 0, 4, 2, 1, np.pi / 4]])
+    b = np.array([[0.0, 0, 0, 2, 4, 1, 0.0]])
+    np.testing.assert_allclose(boxes3d_nearest_bev_iou(a, b), [[1.0]], atol=1e-15)
+    np.testing.assert_allclose(boxes3d_nearest_bev_iou(a - [0, 0, 0, 0, 0, 0, 1e-9], b), [[4 / 12]], atol=1e-15)
+
+
+def test_targets_bad_config_raises():
+    rng = np.random.default_rng(0)
+    one = np.array([1, 1, 1])
+    with pytest.raises(ValueError, match="point_cloud_range"):
+        generate_anchors((4, 4), point_cloud_range=[0, 0, 0])
+    with pytest.raises(ValueError, match="point_cloud_range"):
+        generate_anchors((4, 4), point_cloud_range=[0, 0, np.nan, 1, 1, 1])
+    with pytest.raises(ValueError, match="sizes"):
+        generate_anchors((4, 4), sizes=((1.0, -1.0, 1.0),), bottoms=(0.0,))
+    with pytest.raises(ValueError, match="matched"):
+        assign_anchor_targets(generate_anchors((4, 4)), GTS, np.array([1, 2, 3]), matched=(np.nan, 0.5, 0.5))
+    bad = GTS.copy()
+    bad[0, 4] = -1.0
+    with pytest.raises(ValueError, match="gt_boxes"):
+        assign_anchor_targets(generate_anchors((4, 4)), bad, np.array([1, 2, 3]))
+    with pytest.raises(ValueError, match="stage"):
+        sample_rois(rng, GTS, one, GTS, one, stage=3)
+    for kw, name in (({"fg_ratio": 1.5}, "fg_ratio"), ({"hard_bg_ratio": np.nan}, "hard_bg_ratio"),
+                     ({"cls_fg": (0.5,), "cls_bg": (0.5,)}, "cls_fg"), ({"reg_fg": (0.5, 0.5)}, "reg_fg")):
+        with pytest.raises(ValueError, match=name):
+            sample_rois(rng, GTS, one, GTS, one, **kw)
+    # per-class thresholds for 3 classes: a label 4 has none
+    with pytest.raises(ValueError, match="roi_labels"):
+        sample_rois(rng, GTS, np.array([1, 2, 4]), GTS, one)
+    with pytest.raises(ValueError, match="rois"):
+        sample_rois(rng, bad, one, GTS, one)
+    for st, name in ((SamplingStage(10, 5, 3, (0.1,), (0.9,), ((0.9, 0.8),)), r"intervals\[0\]\[1\]"),
+                     (SamplingStage(10, 5, 3, (0.1,), (1.5,), ((0.7, 0.8),)), r"scales\[0\]"),
+                     (SamplingStage(10, 0, 3, (0.1,), (0.9,), ((0.7, 0.8),)), "random_num"),
+                     (SamplingStage(10, 5, 3, (np.nan,), (0.9,), ((0.7, 0.8),)), r"offsets\[0\]")):
+        with pytest.raises(ValueError, match=name):
+            generate_proposals(rng, GTS, one, st)
+    with pytest.raises(ValueError, match="gt_boxes"):
+        generate_proposals(rng, bad, one)
+
+
+def test_stage_intervals_rise_over_iterations():
+    # the paper's rule: the lower IoU bound of the proposal intervals rises from stage to stage
+    firsts = [st.intervals[0][0] for st in SAMPLING_CONFIG]
+    assert firsts == sorted(firsts) and firsts[0] < firsts[-1]
+    for st in SAMPLING_CONFIG:
+        assert all(lo < hi for lo, hi in st.intervals)
+        assert all(a[1] == b[0] for a, b in zip(st.intervals, st.intervals[1:]))  # contiguous [lo, hi)
+        assert st.intervals[-1][1] == 1.0

@@ -209,6 +209,23 @@ def test_bad_input():
         voxelize(good, UNIT, [1, 1, 1], 2, 2, batch_idx=np.array([0]))
 
 
+def test_key_overflow_is_rejected_not_merged():
+    # a 999999936**3 grid: the int64 key wraps, and (x, y, z) cells (536074, 10, 82799) and
+    # (10, 2000210, 10) would share one key (both points once landed in one voxel); now refused
+    rng_, vs = [0, 0, 0, 1e6, 1e6, 1e6], [1e-3] * 3
+    pts = np.array([[536.0745, 0.0105, 82.7995], [0.0105, 2000.2105, 0.0105]])
+    with pytest.raises(ValueError, match="voxel_size"):
+        voxelize(pts, rng_, vs, 4, 10)
+    with pytest.raises(ValueError, match="voxel_size"):
+        dynamic_voxelize(pts, rng_, vs)
+    with pytest.raises(ValueError, match="voxel_size"):  # an axis >= 2**31, not an OverflowError
+        voxelize(pts, [0, 0, 0, 1, 1, 1], [1e-30] * 3, 4, 10)
+    # a big grid whose key still fits is accepted, and the two cells stay apart
+    pts[1, 1] = 999.0
+    _, coords, _ = voxelize(pts, [0, 0, 0, 1000, 1000, 1000], [1e-3] * 3, 4, 10)
+    assert coords.shape == (2, 4) and (coords[0] != coords[1]).any()
+
+
 # ---------------------------------------------------------------------------------------------
 # dynamic voxelization
 
@@ -231,6 +248,10 @@ def test_dynamic_voxelize():
     np.testing.assert_array_equal(coords[pvi[inside]][:, [3, 2, 1]], cell)
     np.testing.assert_array_equal(coords[pvi[inside], 0], batch[inside])
     assert dynamic_voxelize(np.zeros((0, 3)), UNIT, [1, 1, 1])[0].shape == (0,)
+    with pytest.raises(ValueError, match="points"):
+        dynamic_voxelize(np.array([[0.5, np.nan, 0.5]]), UNIT, [1, 1, 1])
+    with pytest.raises(ValueError, match="points"):
+        dynamic_voxelize(np.array([[0.5, 0.5, -np.inf]]), UNIT, [1, 1, 1])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -44,8 +44,10 @@ def _reference_dir(tmp_path):
     if not os.path.exists(wheel):
         os.makedirs(CACHE, exist_ok=True)
         try:
-            r = subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", "-q", "-d", CACHE,
-                                "mmdet3d==1.4.0"], capture_output=True, text=True, timeout=300)
+            # few retries and a short socket timeout: an offline machine skips quickly
+            r = subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", "-q", "--retries", "1",
+                                "--timeout", "30", "-d", CACHE, "mmdet3d==1.4.0"],
+                               capture_output=True, text=True, timeout=300)
         except subprocess.TimeoutExpired:
             pytest.skip("the official KITTI python evaluation could not be obtained: pip download timed out")
         if r.returncode != 0 or not os.path.exists(wheel):

@@ -92,3 +92,43 @@ def test_corner_loss_matches_torch():
     ref = torch.nn.functional.huber_loss(dist, torch.zeros_like(dist), delta=1.0, reduction="none").mean(1)
     ref.backward(torch.tensor(dout))
     _cmp(out, L.corner_loss_backward(dout, c), ref, pt.grad)
+
+
+
+def test_bb_loss_matches_torch():
+    # upstream pcdet/utils/bbloss.py written in torch (1-D overlaps over the hull extent, |sin|, |cos|)
+    torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
+    from cmfiou_ref.ops.iou_loss import bb_loss, bb_loss_backward, bb_loss_reduced, bb_loss_reduced_backward
+
+    rng = np.random.default_rng(2)
+    n = 80
+    g = np.column_stack([rng.uniform(-1, 1, (n, 3)), rng.uniform(0.5, 3, (n, 3)), rng.uniform(-3, 3, n)])
+    p = g + rng.normal(0, 0.4, (n, 7))
+    p[:, 3:6] = g[:, 3:6] * np.exp(rng.normal(0, 0.3, (n, 3)))
+    p[:5, 0] += 6.0  # disjoint along x: IoU_x = 0
+    gt = torch.tensor(g)
+
+    def iou1d(c1, s1, c2, s2):
+        ov = (torch.minimum(c1 + s1 / 2, c2 + s2 / 2) - torch.maximum(c1 - s1 / 2, c2 - s2 / 2)).clamp_min(0.0)
+        return ov / (torch.maximum(c1 + s1 / 2, c2 + s2 / 2) - torch.minimum(c1 - s1 / 2, c2 - s2 / 2)).clamp_min(0.0)
+
+    def upstream(pt):
+        iou = iou1d(pt[:, 0], pt[:, 3], gt[:, 0], gt[:, 3]) * iou1d(pt[:, 1], pt[:, 4], gt[:, 1], gt[:, 4]) \
+            * iou1d(pt[:, 2], pt[:, 5], gt[:, 2], gt[:, 5]) * (1 - torch.abs(torch.sin(pt[:, 6] - gt[:, 6])))
+        ang = 1.25 * (1 - torch.abs(torch.cos(pt[:, 6] - gt[:, 6])))
+        return 1.5 * (1 - iou + ang + ((gt[:, :3] - pt[:, :3]) ** 2).sum(-1))
+
+    dout = rng.normal(0, 1, n)
+    pt = _t(torch, p)
+    ref = upstream(pt)
+    ref.backward(torch.tensor(dout))
+    out, c = bb_loss(p, g)
+    _cmp(out, bb_loss_backward(dout, c), ref, pt.grad)
+    # the reduction: sum over the fg pairs / (n_fg + 1)
+    fg = rng.integers(0, 2, n)
+    w = torch.tensor(fg / (fg.sum() + 1.0))
+    pt = _t(torch, p)
+    ref = (upstream(pt) * w).sum()
+    ref.backward()
+    tot, c = bb_loss_reduced(p, g, fg)
+    _cmp(tot, bb_loss_reduced_backward(1.0, c), ref, pt.grad)

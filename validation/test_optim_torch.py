@@ -205,3 +205,68 @@ def test_trajectory_float32_matches_torch():
             np.testing.assert_allclose(p[k], t, rtol=2e-6, atol=2e-7, err_msg=k)
             p[k][...] = t
     print(f"float32: max |ours - torch| per step over {T} steps: {worst:.3e}")
+
+
+def test_upstream_leaf_module_groups_leave_mha_in_proj_alone():
+    """OpenPCDet builds adam_onecycle from flatten_model(model) (leaf modules only): MHA's own in_proj
+    parameters are in no group. `skip=upstream_unoptimised(params)` reproduces that trajectory (float64,
+    50 steps, torch's gradients fed to both sides), clipping over every parameter as upstream does."""
+    torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
+    from cmfiou_ref.train.optim import upstream_unoptimised
+
+    torch.manual_seed(0)
+
+    class Head(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.Q_linear = torch.nn.Linear(6, 4, bias=False)
+            self.att = torch.nn.MultiheadAttention(4, 2)
+            self.bn = torch.nn.BatchNorm1d(4)
+
+    m = Head().double()
+    with torch.no_grad():
+        m.att.in_proj_bias.normal_()
+
+    def flatten_model(mod):
+        kids = list(mod.children())
+        return sum(map(flatten_model, kids), []) if kids else [mod]
+
+    leaves = flatten_model(m)
+    bn_types = (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)
+    g_non_bn = [p for leaf in leaves if not isinstance(leaf, bn_types) for p in leaf.parameters()]
+    g_bn = [p for leaf in leaves if isinstance(leaf, bn_types) for p in leaf.parameters()]
+    grouped = {id(p) for p in g_non_bn + g_bn}
+    names = [n for n, _ in m.named_parameters()]
+    p = Params()
+    for n, t in m.named_parameters():
+        p.add(n, t.detach().numpy().copy(), is_bn=n.startswith("bn."))
+    assert [n for n, t in m.named_parameters() if id(t) not in grouped] == upstream_unoptimised(p)
+    opt = torch.optim.Adam([{"params": g_non_bn}, {"params": g_bn}], lr=LR, betas=(0.9, 0.99), eps=1e-8)
+    sched = _torch_onecycle(torch, opt, T + 1, (int(PCT * T) + 1) / (T + 1))
+    ours = AdamOneCycle(p, T, LR, WD, MOMS, DIV, PCT, grad_norm_clip=10.0, skip=upstream_unoptimised(p))
+    rng = np.random.default_rng(7)
+    x = torch.tensor(rng.standard_normal((3, 5, 6)))
+    worst = 0.0
+    for _ in range(T):
+        opt.zero_grad()
+        q = m.Q_linear(x)
+        out = m.att(q, q, q)[0]
+        loss = 3.0 * (m.bn(out.reshape(-1, 4)) ** 2).sum() + out.sum()
+        loss.backward()
+        grads = {n: t.grad.numpy().copy() for n, t in m.named_parameters()}
+        torch.nn.utils.clip_grad_norm_(m.parameters(), 10.0)
+        lr = opt.param_groups[0]["lr"]
+        with torch.no_grad():
+            for t in g_non_bn + g_bn:
+                t.mul_(1 - WD * lr)
+        opt.step()
+        sched.step()
+        p.zero_grad()
+        for n, g in grads.items():
+            p.accumulate_grad(n, g)
+        ours.step()
+        for n, t in m.named_parameters():
+            worst = max(worst, float(np.max(np.abs(p[n] - t.detach().numpy()))))
+            np.testing.assert_allclose(p[n], t.detach().numpy(), rtol=1e-10, atol=1e-10, err_msg=n)
+    assert "att.in_proj_weight" in names
+    print(f"leaf-module groups: max |ours - torch| over {T} steps: {worst:.3e}")

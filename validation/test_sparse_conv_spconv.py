@@ -6,8 +6,18 @@ run-dependent results on this machine. Its backward calls `torch.cuda.current_st
 (the null stream, unused by the CPU kernels).
 
 Checked: output sites (set and order), the pairs of every kernel offset (order included; spconv keeps
-only the first half of a subm rulebook, the rest is its mirror), features
-(float32, <= 1e-5) and the gradients of features and weight.
+only the first half of a subm rulebook, the rest is its mirror), features and the gradients of features
+and weight, in float32:
+    - every single op (ours and spconv's on the same input): elementwise
+      |ours - spconv| <= 1e-5 + 1e-6 |spconv| (measured: max absolute 7.7e-6 at these sizes, on outputs
+      up to ~170; the relative term only matters above |out| ~ 10, where float32's spacing approaches
+      1e-5 (1.5e-5 at 128), so a purely absolute 1e-5 is not a float32 bound there);
+    - conv then inverse chained (each side feeding its own conv output into its inverse), as upstream
+      runs them: elementwise |ours - spconv| <= 1e-5 + 1e-5 |spconv| (the conv's own float32 rounding,
+      ~1e-6, is amplified by the inverse's weights; measured 1.1e-5 absolute on outputs up to ~170);
+    - gradients (sums of up to K * V_out float32 products): max error <= 1e-5 x max(1, largest entry).
+At 64 -> 64 channels both implementations are ~1e-5..1e-4 (absolute) from the float64 result, ~1e-7
+relative, and differ from each other by as much.
 """
 
 import numpy as np
@@ -26,8 +36,8 @@ CASES = [
     ("inverse3d", 3, (9, 12, 10), False, 3, 2, 1, True),
     ("subm2d", 2, (14, 11), True, 3, 1, 1, False),
     ("conv2d_s2_p1", 2, (14, 11), False, 3, 2, 1, False),
+    ("inverse2d", 2, (14, 11), False, 3, 2, 1, True),
 ]
-
 
 
 def _sites(rng, shape, n, batch_size=2):
@@ -66,14 +76,17 @@ def _spconv_pairs(indice_data, K):
     return [(pairs[0, t, :nums[t]].astype(np.int64), pairs[1, t, :nums[t]].astype(np.int64)) for t in range(K)]
 
 
-@pytest.mark.parametrize("channels", [(5, 6), (16, 16)], ids=["fused", "blas"])
-@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-def test_matches_spconv(spc, case, channels):
-    # (5, 6) channels take ops.sparse_conv's fused loop, (16, 16) its BLAS path
-    torch, spconv_pt = spc
+def _grad_ok(mine, ref, what):
+    scale = max(1.0, float(np.abs(ref).max()))
+    err = float(np.abs(mine - ref).max()) if ref.size else 0.0
+    # gradients sum up to K * V_out float32 products: 1e-5 relative to their largest entry
+    assert err <= 1e-5 * scale, (what, err, scale)
+    return err, scale
+
+
+def _check_against_spconv(torch, spconv_pt, case, channels, idx, rng):
+    """Sites, pairs, features and gradients of ours vs spconv on the sites `idx` (batch of 2)."""
     name, D, shape, subm, k, s, p, inverse = case
-    rng = np.random.default_rng(len(name) * 7 + D)
-    idx = _sites(rng, shape, 60)
     ci, co = channels
     x = rng.standard_normal((idx.shape[0], ci)).astype(np.float32)
 
@@ -108,40 +121,71 @@ def test_matches_spconv(spc, case, channels):
     assert tuple(y.spatial_shape) == rb.out_shape
 
     out, cache = sparse_conv(x, w, rb)
+    ref_y = y.features.detach().numpy()
+    err_f = np.abs(out - ref_y).max()
+    np.testing.assert_allclose(out, ref_y, rtol=1e-6, atol=1e-5)  # single op (see the module docstring)
+    msg = f"{name} {ci}->{co}: max |out - spconv| {err_f:.2e}"
     if inverse:
         co2 = 4 if co < 16 else 16
         inv_layer = _layer(spconv_pt, D, False, True, co, co2, k, s, p, "k1")
         w2 = rng.standard_normal(tuple(inv_layer.weight.shape)).astype(np.float32)
         with torch.no_grad():
             inv_layer.weight.copy_(torch.tensor(w2))
+        y.features.retain_grad()
         z = inv_layer(y)
         irb = inverse_rulebook(rb)
         np.testing.assert_array_equal(irb.out_indices, z.indices.numpy())
         np.testing.assert_array_equal(irb.out_indices, idx)
+        ref_z = z.features.detach().numpy()
+        # the inverse alone, on spconv's own input: a single op
+        single, _ = sparse_conv(ref_y, w2, irb)
+        err_inv = np.abs(single - ref_z).max()
+        np.testing.assert_allclose(single, ref_z, rtol=1e-6, atol=1e-5)
+        # chained (our conv output into our inverse): see the module docstring for the bound
         out2, cache2 = sparse_conv(out, w2, irb)
+        err_chain = np.abs(out2 - ref_z).max()
+        np.testing.assert_allclose(out2, ref_z, rtol=1e-5, atol=1e-5)
+        msg += f", inverse alone {err_inv:.2e}, conv+inverse chained {err_chain:.2e} (|z| <= {np.abs(ref_z).max():.0f})"
         ref, mine = z.features, out2
     else:
         ref, mine = y.features, out
     dout = rng.standard_normal(mine.shape).astype(np.float32)
     (ref * torch.tensor(dout)).sum().backward()
-    err_f = np.abs(mine - ref.detach().numpy()).max()
-    np.testing.assert_allclose(mine, ref.detach().numpy(), rtol=1e-5, atol=1e-5)
 
     if inverse:
         dmid, dw2, _ = sparse_conv_backward(dout, cache2)
-        np.testing.assert_allclose(dw2, inv_layer.weight.grad.numpy(), rtol=1e-4, atol=1e-4)
+        _grad_ok(dw2, inv_layer.weight.grad.numpy(), "inverse dW")
+        _grad_ok(dmid, y.features.grad.numpy(), "inverse dx")
         dx, dw, _ = sparse_conv_backward(dmid, cache)
     else:
         dx, dw, _ = sparse_conv_backward(dout, cache)
-    scale_x = max(1.0, np.abs(st.features.grad.numpy()).max())
-    scale_w = max(1.0, np.abs(layer.weight.grad.numpy()).max())
-    err_dx = np.abs(dx - st.features.grad.numpy()).max()
-    err_dw = np.abs(dw - layer.weight.grad.numpy()).max()
-    # gradients sum up to K * V_out float32 products: 1e-5 relative to their largest entry
-    assert err_dx <= 1e-5 * scale_x, err_dx
-    assert err_dw <= 1e-5 * scale_w, err_dw
-    print(f"{name} {ci}->{co}: max |out - spconv| {err_f:.2e}, |dx| {err_dx:.2e} (scale {scale_x:.1f}), "
-          f"|dW| {err_dw:.2e} (scale {scale_w:.1f})")
+    err_dx, scale_x = _grad_ok(dx, st.features.grad.numpy(), "dx")
+    err_dw, scale_w = _grad_ok(dw, layer.weight.grad.numpy(), "dW")
+    print(msg + f", |dx| {err_dx:.2e} (scale {scale_x:.1f}), |dW| {err_dw:.2e} (scale {scale_w:.1f})")
+
+
+@pytest.mark.parametrize("channels", [(5, 6), (16, 16)], ids=["fused", "blas"])
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_matches_spconv(spc, case, channels):
+    # (5, 6) channels take ops.sparse_conv's fused loop, (16, 16) its BLAS path
+    torch, spconv_pt = spc
+    name, D, shape = case[:3]
+    rng = np.random.default_rng(len(name) * 7 + D)
+    _check_against_spconv(torch, spconv_pt, case, channels, _sites(rng, shape, 60), rng)
+
+
+SAME_COORDS = ("subm3d", "conv3d_s2_p1", "inverse3d", "subm2d", "inverse2d")
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c[0] in SAME_COORDS], ids=lambda c: c[0])
+def test_batch_of_two_with_the_same_coordinates(spc, case):
+    """Both batches hold the same coordinates (different features): sites, order and values as spconv."""
+    torch, spconv_pt = spc
+    name, D, shape = case[:3]
+    rng = np.random.default_rng(len(name) + 40)
+    one = _sites(rng, shape, 30, batch_size=1)
+    idx = np.concatenate([one, one + np.array([1] + [0] * D, np.int32)])
+    _check_against_spconv(torch, spconv_pt, case, (5, 6), idx, rng)
 
 
 def test_inverse_restores_strided_input_sites(spc):

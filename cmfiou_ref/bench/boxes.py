@@ -3,8 +3,8 @@ boxes, each with a shapely-based reference (vectorised shapely 2 polygon overlay
 
 The reference IoU is shapely.intersection / area on polygons of the same corners; the reference NMS is
 the same greedy walk with each kept box's IoUs to the remaining candidates computed by shapely.
-`--quick` uses 200 × 200 and 500 boxes. Boxes: Car-sized, random headings, spread over 70 × 80 m for
-the IoU matrix and clustered (many overlaps) for NMS. shapely is a validation extra: without it the
+`--quick` uses 200 × 200 and 500 boxes. Boxes: Car-sized (±20 %), random headings, centres uniform over
+20 × 20 m for the IoU matrix and 40 × 40 m for NMS (thresh 0.1), so many pairs overlap. shapely is a validation extra: without it the
 reference is omitted.
 """
 

@@ -6,7 +6,8 @@ HELP = "benchmark ops (medians) against this machine's GEMM rate and third-party
 
 def add_arguments(p):
     p.add_argument("--ops", default=None, help="comma-separated benchmark names (default: all)")
-    p.add_argument("--json", default=None, metavar="FILE", help="also write the records as JSON")
+    p.add_argument("--json", default="bench.json", metavar="FILE",
+                   help="where to write the records as JSON (default ./bench.json; '-' for none)")
     p.add_argument("--repeat", type=int, default=7, help="timed repeats per case (median reported)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="small inputs (a smoke run)")
@@ -48,7 +49,7 @@ def run(args) -> int:
               f"{_fmt(r['speedup_vs_reference'], '8.2f')}")
         if r.get("extra"):
             print(f"{'':14s} extra: {r['extra']}")
-    if args.json:
+    if args.json and args.json != "-":
         atomic_write_text(args.json, json.dumps(records, indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0

@@ -5,8 +5,10 @@ Without --data: synthesize a scene (data.synthetic), complete the depth of its L
 raw and pseudo points with the upstream grid, and write to --out (default ./demo_out):
     image_points.png   image_2 with the raw LiDAR points (top) and the pseudo points (bottom)
                        coloured by depth (near red, far blue)
-    bev.png            bird's-eye view 0..70.4 m x -40..40 m: raw points white, pseudo points in
-                       their (brightened) image colour, GT boxes green (front edge yellow) under the points
+    bev.png            bird's-eye view 0..70.4 m x -40..40 m (x forward = up, 0.1 m per pixel): pseudo
+                       points magenta (PSEUDO_BEV_COLOUR, a 2 x 2 px dot, so they stay visible on the
+                       black background), raw LiDAR points white (1 px, drawn over them), GT boxes green
+                       (front edge yellow), drawn under the points
     depth.png          completed depth (top) and, for synthetic scenes, the true depth (bottom)
 and print a summary (points, voxels, depth MAE / RMSE vs the truth and vs nearest-neighbour fill).
 With --data DIR --frame ID: the same on a real KITTI frame (DIR holds training/); no depth truth.
@@ -14,6 +16,9 @@ With --data DIR --frame ID: the same on a real KITTI frame (DIR holds training/)
 
 NAME = "demo"
 HELP = "synthesize (or read) a frame, complete depth, make pseudo points, voxelize, write PNGs + summary"
+
+RAW_BEV_COLOUR = (255, 255, 255)     # RGB of raw LiDAR points in bev.png
+PSEUDO_BEV_COLOUR = (255, 0, 255)    # RGB of pseudo points in bev.png (magenta: distinct from boxes and raw)
 
 
 def add_arguments(p):
@@ -68,11 +73,13 @@ def _bev(raw, pseudo, boxes, pcr, res=0.1):
             cv2.polylines(img, [pts.reshape(-1, 1, 2)], True, (0, 255, 0), 1)
             cv2.line(img, tuple(int(t) for t in pts[0]), tuple(int(t) for t in pts[1]), (255, 255, 0), 2)
     c, r = pix(pseudo[:, 0], pseudo[:, 1])
-    ok = (r >= 0) & (r < hh) & (c >= 0) & (c < ww)
-    img[r[ok], c[ok]] = np.clip(pseudo[ok, 5:8] * 0.8 + 60.0, 0, 255).astype(np.uint8)
+    for dr in (0, 1):
+        for dc in (0, 1):
+            ok = (r + dr >= 0) & (r + dr < hh) & (c + dc >= 0) & (c + dc < ww)
+            img[r[ok] + dr, c[ok] + dc] = PSEUDO_BEV_COLOUR
     c, r = pix(raw[:, 0], raw[:, 1])
     ok = (r >= 0) & (r < hh) & (c >= 0) & (c < ww)
-    img[r[ok], c[ok]] = 255
+    img[r[ok], c[ok]] = RAW_BEV_COLOUR
     return img
 
 

@@ -25,9 +25,13 @@ def run(args) -> int:
     from ..eval.plots import pr_curve_png
     from ..npz import atomic_write_text
 
-    classes = [c for c in args.classes.split(",") if c]
+    classes = [c.strip() for c in args.classes.split(",") if c.strip()]
+    if not classes:
+        raise ValueError(f"--classes: expected some of Car, Pedestrian, Cyclist, got {args.classes!r}")
     t0 = time.perf_counter()
     ids = frame_ids(args.gt_dir, args.split)
+    if not ids:
+        raise ValueError(f"no frames to evaluate: {args.split or args.gt_dir} lists no frame ids / label files")
     gts, dts = load_frames(args.gt_dir, args.pred_dir, ids)
     t1 = time.perf_counter()
     res = evaluate(gts, dts, classes)

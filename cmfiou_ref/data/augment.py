@@ -34,7 +34,7 @@ from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..checks import check_array, check_generator
+from ..checks import check_array, check_generator, check_scalar
 from ..ops.iou3d import boxes_iou_bev, points_in_boxes_mask
 
 
@@ -46,6 +46,30 @@ class WorldParams(NamedTuple):
     scale: float
 
 
+def _check_params(params) -> WorldParams:
+    """A WorldParams (or a 3-sequence [rot, flip, scale]) with a finite rotation and a finite scale > 0."""
+    try:
+        rot, fl, sc = params
+    except (TypeError, ValueError):
+        raise ValueError(f"params: expected WorldParams(rotation, flip, scale), got {params!r}") from None
+    return WorldParams(check_scalar("params.rotation", rot), bool(fl),
+                       check_scalar("params.scale", sc, low=0.0, low_inclusive=False))
+
+
+def _points(points) -> np.ndarray:
+    p = check_array("points", points, shape=(None, None), kind="f")
+    if p.shape[1] < 3:
+        raise ValueError(f"points: expected (N, C >= 3) [x, y, z, ...], got shape {p.shape}")
+    return p.copy()
+
+
+def _boxes(boxes) -> np.ndarray:
+    b = check_array("boxes", boxes, shape=(None, None), kind="f")
+    if b.shape[1] < 7:
+        raise ValueError(f"boxes: expected (M, 7+) [x, y, z, dx, dy, dz, heading, ...], got shape {b.shape}")
+    return b.copy()
+
+
 def _rotate_xy(xyz: np.ndarray, angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     out = xyz.copy()
@@ -55,8 +79,10 @@ def _rotate_xy(xyz: np.ndarray, angle: float) -> np.ndarray:
 
 
 def apply_world_points(points: np.ndarray, params: WorldParams) -> np.ndarray:
-    """Rotation, flip, scaling of (N, C) points (a new array; columns >= 3 kept)."""
-    p = check_array("points", points, shape=(None, None)).copy()
+    """Rotation, flip, scaling of (N, C) float points (a new array of the same dtype; columns >= 3 kept).
+    The transform is computed in float64 and rounded once to the points' dtype."""
+    p = _points(points)
+    params = _check_params(params)
     if p.shape[0] == 0:
         return p
     xyz = _rotate_xy(p[:, 0:3].astype(np.float64), params.rotation)
@@ -67,8 +93,11 @@ def apply_world_points(points: np.ndarray, params: WorldParams) -> np.ndarray:
 
 
 def undo_world_points(points: np.ndarray, params: WorldParams) -> np.ndarray:
-    """Inverse of apply_world_points: divide by the scale, undo the flip, rotate by -rotation."""
-    p = check_array("points", points, shape=(None, None)).copy()
+    """Inverse of apply_world_points: divide by the scale, undo the flip, rotate by -rotation.
+    undo(apply(p)) == p to float64 rounding (~1e-15 relative) for float64 points; float32 points are
+    rounded to float32 once by apply and once by undo (a few ulp of the coordinate)."""
+    p = _points(points)
+    params = _check_params(params)
     if p.shape[0] == 0:
         return p
     xyz = p[:, 0:3].astype(np.float64) / params.scale
@@ -80,7 +109,8 @@ def undo_world_points(points: np.ndarray, params: WorldParams) -> np.ndarray:
 
 def apply_world_boxes(boxes: np.ndarray, params: WorldParams) -> np.ndarray:
     """Rotation, flip, scaling of (M, 7+) boxes (a new array)."""
-    b = check_array("boxes", boxes, shape=(None, None)).copy()
+    b = _boxes(boxes)
+    params = _check_params(params)
     if b.shape[0] == 0:
         return b
     b[:, 0:3] = _rotate_xy(b[:, 0:3].astype(np.float64), params.rotation)
@@ -94,7 +124,8 @@ def apply_world_boxes(boxes: np.ndarray, params: WorldParams) -> np.ndarray:
 
 def undo_world_boxes(boxes: np.ndarray, params: WorldParams) -> np.ndarray:
     """Inverse of apply_world_boxes."""
-    b = check_array("boxes", boxes, shape=(None, None)).copy()
+    b = _boxes(boxes)
+    params = _check_params(params)
     if b.shape[0] == 0:
         return b
     b[:, 0:6] = b[:, 0:6] / params.scale
@@ -112,9 +143,13 @@ def world_augment(point_sets: Sequence[np.ndarray], boxes: np.ndarray, rng: np.r
 
     Returns (list of point sets, boxes, WorldParams)."""
     rng = check_generator("rng", rng)
-    rot = float(rng.uniform(rot_range[0], rot_range[1]))
+    lo, hi = (check_scalar("rot_range", v) for v in rot_range)
+    slo, shi = (check_scalar("scale_range", v, low=0.0, low_inclusive=False) for v in scale_range)
+    if lo > hi or slo > shi:
+        raise ValueError(f"rot_range / scale_range: expected (low, high) with low <= high, got {rot_range}, {scale_range}")
+    rot = float(rng.uniform(lo, hi))
     fl = bool(rng.random() < 0.5) if flip else False
-    sc = float(rng.uniform(scale_range[0], scale_range[1]))
+    sc = float(rng.uniform(slo, shi))
     params = WorldParams(rot, fl, sc)
     return [apply_world_points(p, params) for p in point_sets], apply_world_boxes(boxes, params), params
 

@@ -42,7 +42,7 @@ import numpy as np
 
 from ..checks import check_array
 from ..npz import atomic_write_bytes
-from .kitti import KittiFormatError
+from .kitti import KittiFormatError, decode_image
 
 DIAMOND_KERNEL_3 = np.array([[0, 1, 0],
                              [1, 1, 1],
@@ -146,13 +146,8 @@ def read_depth_png(path, expected_shape=None) -> np.ndarray:
     Raises:
         KittiFormatError: undecodable, not a single-channel 16-bit image, or size != expected_shape.
     """
-    import cv2
-
     with open(path, "rb") as f:
-        data = f.read()
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if img is None:
-        raise KittiFormatError(path, 0, "not a decodable image")
+        img = decode_image(path, f.read())
     if img.dtype != np.uint16 or img.ndim != 2:
         raise KittiFormatError(path, 0, f"expected a single-channel uint16 depth PNG, got {img.dtype} {img.shape}")
     if expected_shape is not None and tuple(img.shape) != tuple(expected_shape):

@@ -252,9 +252,12 @@ def read_velodyne(path: PathLike, num_features: int = 4) -> np.ndarray:
         KittiFormatError: size not a multiple of 4 * num_features bytes (truncated file), or a
             NaN / inf value (line = 1-based point index).
     """
+    if isinstance(num_features, (bool, np.bool_)) or not isinstance(num_features, (int, np.integer)) \
+            or num_features < 1:
+        raise ValueError(f"read_velodyne: num_features: expected an integer >= 1, got {num_features!r}")
     with open(path, "rb") as f:
         data = f.read()
-    row = 4 * num_features
+    row = 4 * int(num_features)
     if len(data) % row:
         raise KittiFormatError(path, 0, f"size {len(data)} bytes is not a multiple of {row} "
                                         f"({num_features} float32 per point): truncated or not a velodyne file")
@@ -279,6 +282,22 @@ def write_velodyne(path: PathLike, points: np.ndarray) -> None:
 # images
 
 
+def decode_image(path: PathLike, data: bytes) -> np.ndarray:
+    """cv2.imdecode(data, IMREAD_UNCHANGED), or KittiFormatError "path:0: not a decodable image" for
+    empty / corrupted data and for headers OpenCV refuses (e.g. more than CV_IO_MAX_IMAGE_PIXELS
+    pixels, which OpenCV reports by raising cv2.error rather than returning None)."""
+    import cv2
+
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    except cv2.error as e:
+        msg = str(e).strip().splitlines()[-1][:160]
+        raise KittiFormatError(path, 0, f"not a decodable image (OpenCV: {msg})") from None
+    if img is None:
+        raise KittiFormatError(path, 0, "not a decodable image")
+    return img
+
+
 def read_image(path: PathLike, expected_shape: Optional[Tuple[int, int]] = None) -> np.ndarray:
     """Read an image_2 PNG as uint8 RGB (H, W, 3) (OpenCV decodes BGR; converted here).
 
@@ -291,12 +310,11 @@ def read_image(path: PathLike, expected_shape: Optional[Tuple[int, int]] = None)
     import cv2
 
     with open(path, "rb") as f:
-        data = f.read()
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if img is None:
-        raise KittiFormatError(path, 0, "not a decodable image")
+        img = decode_image(path, f.read())
     if img.dtype != np.uint8:
         raise KittiFormatError(path, 0, f"expected an 8-bit image, got {img.dtype}")
+    if img.ndim == 3 and img.shape[2] not in (3, 4):
+        raise KittiFormatError(path, 0, f"expected a grey, RGB or RGBA image, got {img.shape[2]} channels")
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)
     elif img.shape[2] == 4:

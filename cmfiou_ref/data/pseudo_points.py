@@ -48,7 +48,7 @@ from typing import Tuple
 
 import numpy as np
 
-from ..checks import check_array, check_generator
+from ..checks import check_array, check_generator, check_scalar
 from ..conventions import TAG_PSEUDO, TAG_RAW
 from ..npz import atomic_write_bytes
 from .kitti import KittiFormatError
@@ -140,6 +140,7 @@ def random_discard(points: np.ndarray, rate: float, rng: np.random.Generator) ->
     """Keep int(N (1 - rate)) rows of a uniform shuffle (in shuffled order)."""
     p = check_array("points", points, shape=(None, None))
     rng = check_generator("rng", rng)
+    rate = check_scalar("rate", rate, low=0.0, high=1.0)
     choice = rng.permutation(p.shape[0])
     return p[choice[: int(p.shape[0] * (1.0 - rate))]]
 
@@ -149,6 +150,9 @@ def bin_discard(points: np.ndarray, rng: np.random.Generator, bin_num: int = 10,
     """Distance-binned discard of pseudo points (upstream input_point_discard; module docstring)."""
     p = check_array("points", points, shape=(None, None))
     rng = check_generator("rng", rng)
+    bin_num = check_scalar("bin_num", bin_num, low=1, integer=True)
+    rate = check_scalar("rate", rate, low=0.0, high=1.0)
+    max_dis = check_scalar("max_dis", max_dis, low=0.0, low_inclusive=False)
     n = p.shape[0]
     if n == 0:
         return p
@@ -221,8 +225,38 @@ def write_velodyne_depth(path, raw: np.ndarray, pseudo: np.ndarray) -> None:
     atomic_write_bytes(os.fspath(path), _npy_bytes(velodyne_depth_array(raw, pseudo)))
 
 
+def _check_npy_header(path) -> None:
+    fmt = np.lib.format
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        try:
+            version = fmt.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = fmt.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, _, dtype = fmt.read_array_header_2_0(f)
+            else:
+                return  # other versions: np.load validates (the checks after it still apply)
+        except Exception as e:  # the tokenizer, ast, struct or format code, depending on the damage
+            raise KittiFormatError(path, 0, f"not a readable .npy header ({type(e).__name__}: {e})") from None
+        data_bytes = size - f.tell()
+    if dtype.hasobject:
+        raise KittiFormatError(path, 0, f"not a readable .npy array (dtype {dtype} needs pickle, which is not allowed)")
+    if dtype.kind != "f" or len(shape) != 2 or shape[1] != 8:
+        raise KittiFormatError(path, 0, f"expected a float (N, 8) array, got {dtype} {shape}")
+    need = int(shape[0]) * 8 * dtype.itemsize
+    if need != data_bytes:
+        raise KittiFormatError(path, 0, f"header declares {dtype} {shape} = {need} data bytes, the file holds "
+                                        f"{data_bytes}: truncated or corrupted")
+
+
 def read_velodyne_depth(path) -> np.ndarray:
-    """Read a velodyne_depth .npy as float32 (N, 8) (upstream `np.load(...).astype(float32)`), validated."""
+    """Read a velodyne_depth .npy as float32 (N, 8) (upstream `np.load(...).astype(float32)`), validated.
+
+    The .npy header (versions 1.0 / 2.0) is checked before any data is read: a float (N, 8) array
+    whose data is exactly the rest of the file (a header declaring more data than the file holds, or
+    trailing bytes, is an error, never a huge allocation or a silently ignored tail)."""
+    _check_npy_header(path)
     try:
         a = np.load(os.fspath(path), allow_pickle=False)
     except FileNotFoundError:

@@ -32,17 +32,32 @@ is (x, z, l, w, rotation_y) (rotation about the camera y axis), the 3D box spans
 float64 (cmfiou_ref.ops.iou3d).
 
 Deliberate differences from the official python evaluation: its rotated IoU runs in float32 on the
-GPU (rotate_iou_gpu_eval) and returns about 0 for two identical rotated boxes and small errors near
-the thresholds; ours is exact in float64, so an identical box has IoU 1 and a detection at IoU 0.7 +
-1e-6 is a match. Apart from such float32 artefacts, the numbers are the same (tested against the
-official python evaluation when it can be obtained, validation/test_kitti_eval_official.py).
+GPU (rotate_iou_gpu_eval) and returns wrong values for two identical rotated boxes (0 or 1/3 instead
+of 1, e.g. at rotation_y 0.3 or pi/4) and small errors near the thresholds; ours is exact in float64,
+so an identical box has IoU 1 and a detection at IoU 0.7 + 1e-6 is a match. Apart from such float32
+artefacts, the numbers are the same (tested against the official python evaluation when it can be
+obtained, validation/test_kitti_eval_official.py). Class names are compared case-sensitively (the
+file reader rejects names outside data.kitti.KITTI_TYPES); the official code lower-cases them.
 
-Edge rules: a class with no valid GT has AP 0 (no thresholds); with fewer than 40 valid GTs a
-perfect detector cannot reach 100 R40 at every recall position (the known small-sample behaviour of
-get_thresholds). Frames without detections are fine (a missing result file = no detections).
-Distance-binned AP (`evaluate(..., distance_bins=...)`) restricts GT and detections to a range of
-camera-frame distance sqrt(x^2 + z^2): GT outside the bin are ignored (1), detections outside it are
-ignored (1), so neither counts as FN or FP.
+AOS is computed only when the first detection found (first frame with detections, its first row)
+has alpha != -10: OpenPCDet's get_official_eval_result rule, which we follow. The devkit's C++
+instead disables AOS when any detection has alpha -10, and mmdet3d's kitti_eval enables it when any
+detection has alpha != -10 (and the first GT's alpha is not -10). So with alpha -10 on the first
+detection only we (like OpenPCDet and the devkit) report no AOS, while with a valid first alpha and
+-10 further on we (like OpenPCDet) compute AOS with those -10 alphas included. Without AOS the
+summary has no aos lines and the aos entries are 0.
+
+Inputs are validated (`evaluate`): every FrameAnnos field has its shape (N,), (N, 4) or (N, 3) and
+finite values, else ValueError naming the frame and field; fields are evaluated in float64.
+
+Edge rules: no frames, or a class with no valid GT, gives AP 0 (no thresholds); with fewer than 40
+valid GTs a perfect detector cannot reach 100 R40 at every recall position (the known small-sample
+behaviour of get_thresholds). Frames without detections are fine (a missing result file = no
+detections). Distance-binned AP (`evaluate(..., distance_bin=(lo, hi))`, lo <= d < hi) restricts GT
+and detections to a range of camera-frame distance d = sqrt(x^2 + z^2) of their own centres: GT
+outside the bin are ignored (1), detections outside it are ignored (1), so neither counts as FN or
+FP; as with small detections, a valid GT matched only by an ignored (out-of-bin) detection counts
+neither as TP nor as FN.
 """
 
 from __future__ import annotations
@@ -54,6 +69,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 
 from .._jit import njit
+from ..checks import check_array
 from ..ops.iou3d import rotated_overlap_bev
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
@@ -368,6 +384,11 @@ def get_thresholds(scores: np.ndarray, num_gt: int, num_sample_pts: int = N_SAMP
 # the evaluation
 
 
+def _empty(shape):
+    # the zero-size version of a reshape target such as (-1,) or (-1, 4)
+    return tuple(0 if k == -1 else k for k in shape)
+
+
 class _Flat:
     """All frames' GT and detections concatenated, with per-frame offsets, for the numba kernels."""
 
@@ -376,7 +397,7 @@ class _Flat:
         self.gt_off = np.cumsum([0] + [len(g) for g in gts]).astype(np.int64)
         self.dt_off = np.cumsum([0] + [len(d) for d in dts]).astype(np.int64)
         self.ov_off = np.cumsum([0] + [len(g) * len(d) for g, d in zip(gts, dts)]).astype(np.int64)
-        cat = lambda xs, shape: np.ascontiguousarray(np.concatenate(xs).reshape(shape)) if xs else np.zeros(shape)  # noqa
+        cat = lambda xs, shape: np.ascontiguousarray(np.concatenate(xs).reshape(shape)) if xs else np.zeros(_empty(shape))  # noqa
         self.gt_alpha = cat([g.alpha for g in gts], (-1,))
         self.dt_alpha = cat([d.alpha for d in dts], (-1,))
         self.dt_score = cat([d.score for d in dts], (-1,))
@@ -393,7 +414,7 @@ class _Flat:
             dcs.append(c)
             nvalid += n
         dc_off = np.cumsum([0] + [len(c) for c in dcs]).astype(np.int64)
-        cat = lambda xs, shape, dt: np.ascontiguousarray(np.concatenate(xs).reshape(shape).astype(dt)) if xs else np.zeros(shape, dt)  # noqa
+        cat = lambda xs, shape, dt: np.ascontiguousarray(np.concatenate(xs).reshape(shape).astype(dt)) if xs else np.zeros(_empty(shape), dt)  # noqa
         return (cat(ig, (-1,), np.int64), cat(idt, (-1,), np.int64), cat(dcs, (-1, 4), np.float64), dc_off, nvalid)
 
 
@@ -451,6 +472,28 @@ class EvalResult:
     compute_aos: bool
 
 
+_FIELD_SHAPES = (("truncated", ()), ("occluded", ()), ("alpha", ()), ("bbox", (4,)), ("dimensions", (3,)),
+                 ("location", (3,)), ("rotation_y", ()), ("score", ()))
+
+
+def _checked_frame(a, what: str) -> FrameAnnos:
+    """`a` validated (shapes, finite, occluded integer-valued) and converted to float64 / int64."""
+    if not isinstance(a, FrameAnnos):
+        raise ValueError(f"{what}: expected a FrameAnnos, got {type(a).__name__}")
+    name = check_array(f"{what}.name", a.name, shape=(None,), kind="UO").astype(str)
+    n = len(name)
+    out = {"name": name}
+    for field, tail in _FIELD_SHAPES:
+        x = check_array(f"{what}.{field}", getattr(a, field), shape=(n,) + tail, kind="fiu")
+        if field == "occluded":
+            if x.size and not np.all(np.asarray(x, np.float64) == np.round(x)):
+                raise ValueError(f"{what}.occluded: expected integer values, got {x}")
+            out[field] = np.ascontiguousarray(x, dtype=np.int64)
+        else:
+            out[field] = np.ascontiguousarray(x, dtype=np.float64)
+    return FrameAnnos(**out)
+
+
 def evaluate(gt_frames: Sequence[FrameAnnos], dt_frames: Sequence[FrameAnnos],
              classes: Sequence[str] = CLASSES, distance_bin: Optional[Tuple[float, float]] = None,
              overlap_sets: Optional[Dict[str, Dict[str, Tuple[float, float, float]]]] = None) -> EvalResult:
@@ -468,6 +511,8 @@ def evaluate(gt_frames: Sequence[FrameAnnos], dt_frames: Sequence[FrameAnnos],
         if c not in STANDARD_OVERLAPS:
             raise ValueError(f"evaluate: classes: unknown class {c!r}; expected some of {CLASSES}")
     overlap_sets = overlap_sets or {"standard": STANDARD_OVERLAPS, "loose": LOOSE_OVERLAPS}
+    gt_frames = [_checked_frame(a, f"gt_frames[{i}]") for i, a in enumerate(gt_frames)]
+    dt_frames = [_checked_frame(a, f"dt_frames[{i}]") for i, a in enumerate(dt_frames)]
     # AOS only when the detections carry an orientation (alpha != -10 on the first detection found)
     compute_aos = False
     for d in dt_frames:

@@ -12,8 +12,9 @@ Layout (ny, nx, n_classes · n_rotations, 7), flattened row-major: for each y, x
 class 0 rotation 1, class 1 rotation 0, ... (the order of the head's 6 anchors per location).
 
 Anchor assigner (`assign_anchor_targets`, MATCH_HEIGHT False, POS_FRACTION -1, per class):
-    overlap = nearest-BEV IoU (axis-aligned after snapping each heading to the nearest axis;
-    `boxes3d_nearest_bev_iou`) between that class's anchors and GT boxes;
+    overlap = nearest-BEV IoU (axis-aligned after snapping each heading to the nearest axis: dx, dy
+    swap when |limit_period(r, 0.5, π)| >= π/4, as upstream; `boxes3d_nearest_bev_iou`) between that
+    class's anchors and GT boxes;
     labels start at -1; an anchor with the best overlap for some GT (every anchor tying that GT's
     maximum, when the maximum > 0) is positive for its argmax GT (ties: lowest GT index); anchors with
     max overlap >= matched are positive; anchors with max overlap < unmatched become 0 (background),
@@ -43,6 +44,10 @@ Proposal generation (`generate_proposals`, paper §III-C, upstream SAMPLING_CONF
     The interval is half-open [lo, hi) as the paper writes it; upstream tests (lo, hi] — the two differ
     only on a set of measure zero. Random draws, in order: per round and split, uniforms of shape
     (G, random_num, 7) (3 offsets, 3 scales, 1 heading), then the final subset permutation.
+
+Bad input raises ValueError naming the argument: NaN/inf or negative box sizes, IoU thresholds outside
+[0, 1], cls_fg <= cls_bg, roi/gt labels beyond the per-class threshold lists, an unknown stage, a
+SamplingStage with lo >= hi, scales outside (0, 1] or random_num < 1.
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ import numpy as np
 from ..checks import InputError, check_float, check_generator, check_index, check_scalar
 from ..conventions import POINT_CLOUD_RANGE
 from ..ops.box_coder import encode_boxes
-from ..ops.iou3d import boxes_iou3d
+from ..ops.iou3d import _check_boxes, boxes_iou3d
 
 # Upstream DENSE_HEAD.ANCHOR_GENERATOR_CONFIG (Car, Pedestrian, Cyclist)
 ANCHOR_SIZES = ((3.9, 1.6, 1.56), (0.8, 0.6, 1.73), (1.76, 0.6, 1.73))
@@ -100,7 +105,14 @@ def generate_anchors(feature_map_size=FEATURE_MAP_SIZE, point_cloud_range=POINT_
     """Anchors (ny, nx, n_classes · n_rot, 7) float64 (layout in the module docstring)."""
     nx = check_scalar("feature_map_size[0]", feature_map_size[0], low=2, integer=True)
     ny = check_scalar("feature_map_size[1]", feature_map_size[1], low=2, integer=True)
-    r = [float(v) for v in point_cloud_range]
+    r = check_float("point_cloud_range", np.asarray(point_cloud_range, dtype=np.float64), shape=(6,))
+    if not (r[3] > r[0] and r[4] > r[1]):
+        raise InputError(f"point_cloud_range: expected x_max > x_min and y_max > y_min, got {r.tolist()}")
+    sizes = check_float("sizes", np.asarray(sizes, dtype=np.float64), shape=(None, 3))
+    if (sizes <= 0).any():
+        raise InputError(f"sizes: expected positive [dx, dy, dz] per class, got {sizes.tolist()}")
+    bottoms = check_float("bottoms", np.asarray(bottoms, dtype=np.float64), shape=(None,))
+    rotations = check_float("rotations", np.asarray(rotations, dtype=np.float64), shape=(None,))
     if len(sizes) != len(bottoms):
         raise InputError(f"bottoms: expected {len(sizes)} values (one per class), got {len(bottoms)}")
     xs = r[0] + np.arange(nx) * ((r[3] - r[0]) / (nx - 1))
@@ -129,7 +141,7 @@ def anchor_class_ids(n_classes=3, n_rotations=2) -> np.ndarray:
 def _nearest_bev(boxes):
     # (N, 7) -> (N, 4) axis-aligned [x1, y1, x2, y2] after snapping the heading to the nearest axis
     rot = np.abs(boxes[:, 6] - np.floor(boxes[:, 6] / np.pi + 0.5) * np.pi)
-    swap = rot > np.pi / 4
+    swap = rot >= np.pi / 4  # upstream keeps [dx, dy] only for |rot| < π/4
     dx = np.where(swap, boxes[:, 4], boxes[:, 3])
     dy = np.where(swap, boxes[:, 3], boxes[:, 4])
     return np.stack([boxes[:, 0] - dx / 2, boxes[:, 1] - dy / 2, boxes[:, 0] + dx / 2, boxes[:, 1] + dy / 2], 1)
@@ -137,8 +149,8 @@ def _nearest_bev(boxes):
 
 def boxes3d_nearest_bev_iou(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
     """(N, M) axis-aligned BEV IoU after snapping headings to the nearest axis (OpenPCDet)."""
-    boxes_a = check_float("boxes_a", boxes_a, shape=(None, 7)).astype(np.float64)
-    boxes_b = check_float("boxes_b", boxes_b, shape=(None, 7)).astype(np.float64)
+    boxes_a = _check_boxes("boxes_a", boxes_a).astype(np.float64)
+    boxes_b = _check_boxes("boxes_b", boxes_b).astype(np.float64)
     a, b = _nearest_bev(boxes_a), _nearest_bev(boxes_b)
     iw = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
     ih = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
@@ -147,6 +159,14 @@ def boxes3d_nearest_bev_iou(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndar
     area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
     union = area_a[:, None] + area_b[None, :] - inter
     return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
+
+
+def _thresholds(name, values, n=None):
+    """Per-class IoU thresholds: finite values in [0, 1] (n of them when n is given)."""
+    v = check_float(name, np.atleast_1d(np.asarray(values, dtype=np.float64)), shape=(None,) if n is None else (n,))
+    if v.size == 0 or v.min() < 0 or v.max() > 1:
+        raise InputError(f"{name}: expected IoU thresholds in [0, 1], got {v.tolist()}")
+    return v
 
 
 class AnchorTargets(NamedTuple):
@@ -198,11 +218,14 @@ def assign_anchor_targets(anchors: np.ndarray, gt_boxes: np.ndarray, gt_labels: 
         anchors = anchors[None, :, None, :]
     if anchors.ndim != 4 or anchors.shape[-1] != 7:
         raise InputError(f"anchors: expected shape (ny, nx, K, 7) or (A, 7), got {anchors.shape}")
+    _check_boxes("anchors", anchors.reshape(-1, 7))
     n_cls = len(matched)
     if len(unmatched) != n_cls or anchors.shape[2] % n_cls:
         raise InputError(f"matched/unmatched: expected one threshold per class dividing {anchors.shape[2]} slots")
     n_rot = anchors.shape[2] // n_cls
-    gt_boxes = check_float("gt_boxes", gt_boxes, shape=(None, 7)).astype(np.float64)
+    matched = _thresholds("matched", matched, n_cls)
+    unmatched = _thresholds("unmatched", unmatched, n_cls)
+    gt_boxes = _check_boxes("gt_boxes", gt_boxes).astype(np.float64)
     gt_labels = check_index("gt_labels", gt_labels, shape=(gt_boxes.shape[0],), low=1, high=n_cls + 1)
     ny, nx, K, _ = anchors.shape
     labels = np.zeros((ny, nx, K), np.int64)
@@ -277,14 +300,29 @@ def sample_rois(rng: np.random.Generator, rois, roi_labels, gt_boxes, gt_labels,
         cls_fg, cls_bg, reg_fg: per-class sequences (or one value for all).
     """
     rng = check_generator("rng", rng)
-    rois = check_float("rois", rois, shape=(None, 7)).astype(np.float64)
+    rois = _check_boxes("rois", rois).astype(np.float64)
     roi_labels = check_index("roi_labels", roi_labels, shape=(rois.shape[0],), low=1)
-    gt_boxes = check_float("gt_boxes", gt_boxes, shape=(None, 7)).astype(np.float64)
+    gt_boxes = _check_boxes("gt_boxes", gt_boxes).astype(np.float64)
     gt_labels = check_index("gt_labels", gt_labels, shape=(gt_boxes.shape[0],), low=1)
     if rois.shape[0] == 0:
         raise InputError("rois: expected at least one roi to sample from")
-    reg_fg = REG_FG_THRESH[stage] if reg_fg is None else reg_fg
+    if reg_fg is None:
+        stage = check_scalar("stage", stage, low=0, high=len(REG_FG_THRESH) - 1, integer=True)
+        reg_fg = REG_FG_THRESH[stage]
     n = check_scalar("roi_per_image", roi_per_image, low=1, integer=True)
+    fg_ratio = check_scalar("fg_ratio", fg_ratio, low=0, high=1)
+    hard_bg_ratio = check_scalar("hard_bg_ratio", hard_bg_ratio, low=0, high=1)
+    cls_bg_lo = check_scalar("cls_bg_lo", cls_bg_lo, low=0, high=1)
+    reg_fg, cls_fg, cls_bg = (_thresholds(k, v) for k, v in (("reg_fg", reg_fg), ("cls_fg", cls_fg), ("cls_bg", cls_bg)))
+    n_cls = max(reg_fg.size, cls_fg.size, cls_bg.size)
+    if n_cls > 1:
+        for k, v in (("reg_fg", reg_fg), ("cls_fg", cls_fg), ("cls_bg", cls_bg)):
+            if v.size not in (1, n_cls):
+                raise InputError(f"{k}: expected 1 or {n_cls} per-class values, got {v.size}")
+        for k, lab in (("roi_labels", roi_labels), ("gt_labels", gt_labels)):
+            check_index(k, lab, low=1, high=n_cls + 1)
+    if (cls_fg <= cls_bg).any():
+        raise InputError(f"cls_fg: expected above cls_bg for every class, got {cls_fg.tolist()} and {cls_bg.tolist()}")
     max_ov, assign = max_iou_same_class(rois, roi_labels, gt_boxes, gt_labels)
     reg_t = _per_label(reg_fg, roi_labels)
     fg_t = np.minimum(reg_t, _per_label(cls_fg, roi_labels))
@@ -336,6 +374,24 @@ def jitter_boxes(rng, gt_boxes, n, offset, scale):
     return out
 
 
+def _check_stage(stage):
+    """A SamplingStage: counts >= 0 (random_num >= 1), offsets >= 0, scales in (0, 1], 0 <= lo < hi <= 1."""
+    if not isinstance(stage, SamplingStage):
+        raise InputError(f"stage: expected a SamplingStage, got {type(stage).__name__}")
+    check_scalar("stage.sam_per_image", stage.sam_per_image, integer=True)
+    check_scalar("stage.random_num", stage.random_num, low=1, integer=True)
+    check_scalar("stage.each_bbox", stage.each_bbox, low=0, integer=True)
+    if not (len(stage.offsets) == len(stage.scales) == len(stage.intervals)):
+        raise InputError("stage: expected as many offsets, scales and intervals")
+    for j, (o, sc, iv) in enumerate(zip(stage.offsets, stage.scales, stage.intervals)):
+        check_scalar(f"stage.offsets[{j}]", o, low=0)
+        check_scalar(f"stage.scales[{j}]", sc, low=0, high=1, low_inclusive=False)
+        if len(iv) != 2:
+            raise InputError(f"stage.intervals[{j}]: expected a pair (lo, hi), got {iv!r}")
+        lo = check_scalar(f"stage.intervals[{j}][0]", iv[0], low=0, high=1)
+        check_scalar(f"stage.intervals[{j}][1]", iv[1], low=lo, high=1, low_inclusive=False)
+
+
 def generate_proposals(rng: np.random.Generator, gt_boxes, gt_labels, stage: SamplingStage = SAMPLING_CONFIG[0],
                        sam_per_image=None, max_rounds: int = 1, sub_bins: int = 1) -> Proposals:
     """GT-based uniform proposal generation for one image (module docstring).
@@ -354,8 +410,9 @@ def generate_proposals(rng: np.random.Generator, gt_boxes, gt_labels, stage: Sam
     final subset permutation.
     """
     rng = check_generator("rng", rng)
-    gt_boxes = check_float("gt_boxes", gt_boxes, shape=(None, 7)).astype(np.float64)
+    gt_boxes = _check_boxes("gt_boxes", gt_boxes).astype(np.float64)
     gt_labels = check_index("gt_labels", gt_labels, shape=(gt_boxes.shape[0],), low=0)
+    _check_stage(stage)
     max_rounds = check_scalar("max_rounds", max_rounds, low=1, integer=True)
     sub_bins = check_scalar("sub_bins", sub_bins, low=1, integer=True)
     G = gt_boxes.shape[0]
@@ -387,7 +444,7 @@ def generate_proposals(rng: np.random.Generator, gt_boxes, gt_labels, stage: Sam
     gidx = np.array([p[2] for p in parts], np.int64)
     ious = np.array([p[3] for p in parts])
     inter = np.array([p[4] for p in parts], np.int64)
-    k = stage.sam_per_image if sam_per_image is None else int(sam_per_image)
+    k = stage.sam_per_image if sam_per_image is None else check_scalar("sam_per_image", sam_per_image, integer=True)
     if k > 0:
         sel = rng.permutation(rois.shape[0])[:k]
         rois, gidx, ious, inter = rois[sel], gidx[sel], ious[sel], inter[sel]

@@ -5,7 +5,7 @@
 and `indice_dict`, the rulebook cache keyed like spconv's `indice_key`. Tensors derived from one another
 share the same dict object, so:
     - `subm_conv` with a key reuses the stored subm rulebook of that key (same sites required);
-    - `sparse_conv` with a key stores its "conv" rulebook there;
+    - `sparse_conv` with a key stores its "conv" rulebook there (a key already present is an error);
     - `inverse_conv` with a key takes that "conv" rulebook and restores exactly its input sites, in the
       same order (the input must sit on that conv's output sites, in order).
 
@@ -82,7 +82,10 @@ class ConvCache(NamedTuple):
     conv: _sc.SparseConvCache
 
 
-def _same_sites(rb_sites, x: SparseTensor, what: str, key: str):
+def _same_sites(rb_sites, rb_shape, x: SparseTensor, what: str, key: str):
+    if tuple(rb_shape) != x.spatial_shape:
+        raise InputError(f"x: indice_key {key!r} holds a rulebook whose {what} spatial_shape {tuple(rb_shape)} "
+                         f"differs from x's {x.spatial_shape}")
     if rb_sites is x.indices:
         return
     if rb_sites.shape != x.indices.shape or not np.array_equal(rb_sites, x.indices):
@@ -121,7 +124,7 @@ def subm_conv(x: SparseTensor, weight: np.ndarray, bias: Optional[np.ndarray] = 
         if rb.kind != "subm" or rb.kernel_size != k or rb.dilation != dil:
             raise InputError(f"indice_key: {indice_key!r} holds a {rb.kind!r} rulebook with kernel {rb.kernel_size} "
                              f"and dilation {rb.dilation}, not a subm rulebook with kernel {k} and dilation {dil}")
-        _same_sites(rb.in_indices, x, "input", indice_key)
+        _same_sites(rb.in_indices, rb.in_shape, x, "input", indice_key)
     else:
         rb = build_rulebook(x.indices, x.spatial_shape, x.batch_size, k, subm=True, dilation=dilation)
         if indice_key is not None:
@@ -133,12 +136,16 @@ def sparse_conv(x: SparseTensor, weight: np.ndarray, bias: Optional[np.ndarray] 
                 dilation=1, indice_key: Optional[str] = None):
     """Regular / strided sparse convolution (spconv SparseConv3d / SparseConv2d).
 
-    The rulebook is stored under `indice_key` (for the paired `inverse_conv`).
+    The rulebook is stored under `indice_key` (for the paired `inverse_conv`); as in spconv, a key that
+    already holds a rulebook is an error (only subm rulebooks are reused), never silently replaced.
 
     Returns:
         (y on the new sites, cache for `conv_backward`).
     """
     _check_tensor("x", x)
+    if indice_key is not None and indice_key in x.indice_dict:
+        raise InputError(f"indice_key: {indice_key!r} already holds a {x.indice_dict[indice_key].kind!r} rulebook "
+                         f"(spconv reuses only subm keys; give each regular conv its own key)")
     weight = check_float("weight", weight)
     if weight.ndim != x.ndim + 2:
         raise InputError(f"weight: expected {x.ndim + 2} axes (Co, *k, Ci), got shape {tuple(weight.shape)}")
@@ -161,7 +168,7 @@ def inverse_conv(x: SparseTensor, weight: np.ndarray, bias: Optional[np.ndarray]
         raise InputError(f"indice_key: {indice_key!r} is not in x.indice_dict (keys {sorted(x.indice_dict)})")
     if rb.kind != "conv":
         raise InputError(f"indice_key: {indice_key!r} holds a {rb.kind!r} rulebook, an inverse conv needs 'conv'")
-    _same_sites(rb.out_indices, x, "output", indice_key)
+    _same_sites(rb.out_indices, rb.out_shape, x, "output", indice_key)
     return _run(x, weight, bias, inverse_rulebook(rb))
 
 
@@ -223,6 +230,7 @@ def add_backward(dout: np.ndarray, cache: AddCache):
 class ToDenseCache(NamedTuple):
     indices: np.ndarray  # (V, 1 + D) int64
     shape: tuple         # (B, C, *spatial)
+    dtype: np.dtype      # the features' dtype
 
 
 def to_dense(x: SparseTensor):
@@ -233,12 +241,12 @@ def to_dense(x: SparseTensor):
     grid = np.zeros((x.batch_size,) + x.spatial_shape + (C,), x.features.dtype)
     grid[tuple(idx.T)] = x.features  # sites are unique, so plain assignment
     shape = (x.batch_size, C) + x.spatial_shape
-    return np.ascontiguousarray(np.moveaxis(grid, -1, 1)), ToDenseCache(idx, shape)
+    return np.ascontiguousarray(np.moveaxis(grid, -1, 1)), ToDenseCache(idx, shape, x.features.dtype)
 
 
 def to_dense_backward(dout: np.ndarray, cache: ToDenseCache) -> np.ndarray:
     """dfeatures (V, C): dout read at the active sites."""
-    dout = check_float("dout", dout, shape=cache.shape)
+    dout = check_float("dout", dout, shape=cache.shape, dtype=cache.dtype)
     return np.ascontiguousarray(np.moveaxis(dout, 1, -1)[tuple(cache.indices.T)])
 
 

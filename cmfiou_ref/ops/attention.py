@@ -26,7 +26,7 @@ Backward: gradients for `inputs` (all stages), `query` and every weight. Upstrea
 tensor as inputs[L-1]; pass `query=None` to use inputs[L-1] and get its gradient folded into
 dinputs[L-1] (the caller does not add anything).
 
-Edge rules: R = 0 gives (0, 2E) outputs and zero weight gradients; L must be >= 1; E must divide by H;
+Edge rules: R = 0 gives (0, 2E) outputs and zero weight gradients; L and E must be >= 1; E must divide by H;
 NaN / inf raise ValueError naming the argument. The softmax subtracts the per-row max, so large scores
 do not overflow. The attention core (O(R L E) work, small beside the O(R E^2) linear maps, which run
 in BLAS) is a serial loop over RoIs, so results are bit-identical for any NUMBA_NUM_THREADS.
@@ -173,6 +173,8 @@ def cross_attention(inputs: np.ndarray, query: Optional[np.ndarray], q_weight: n
     dt = inputs.dtype
     if L < 1:
         raise InputError(f"inputs: expected at least one stage (L >= 1), got shape {tuple(inputs.shape)}")
+    if E < 1:
+        raise InputError(f"inputs: expected at least one feature (E >= 1), got shape {tuple(inputs.shape)}")
     query_from_inputs = query is None
     query = inputs[L - 1] if query is None else check_float("query", query, shape=(R, E), dtype=dt)
     H = check_scalar("num_heads", num_heads, low=1, integer=True)
@@ -189,6 +191,18 @@ def cross_attention(inputs: np.ndarray, query: Optional[np.ndarray], q_weight: n
     check_float("out_proj_weight", out_proj_weight, shape=(E, E), dtype=dt)
     check_float("out_proj_bias", out_proj_bias, shape=(E,), dtype=dt)
 
+    try:
+        return _cross_attention(inputs, query, q_weight, k_weight, v_weight, in_proj_weight, in_proj_bias,
+                                out_proj_weight, out_proj_bias, inv_freq, H, query_from_inputs)
+    except InputError as e:  # the inner linear maps validate their (intermediate) inputs
+        raise InputError(f"inputs: finite inputs overflow {dt} inside the attention ({e})") from None
+
+
+def _cross_attention(inputs, query, q_weight, k_weight, v_weight, in_proj_weight, in_proj_bias, out_proj_weight,
+                     out_proj_bias, inv_freq, H, query_from_inputs):
+    L, R, E = inputs.shape
+    dt = inputs.dtype
+    dp = 2 * inv_freq.shape[0]
     pos = positional_embedding(np.arange(1, L + 1), inv_freq).astype(dt)  # (L, Dp): positions 1..L
     xk = np.concatenate([inputs, np.broadcast_to(pos[:, None, :], (L, R, dp))], axis=2)  # (L, R, E + Dp)
     xq = np.concatenate([query, np.broadcast_to(pos[L - 1], (R, dp))], axis=1)  # (R, E + Dp), position L

@@ -26,7 +26,9 @@ Edge rules:
     - eval accepts M = 0 (empty output); C = 0 is allowed in both modes.
     - running_mean / running_var are updated IN PLACE in training: they must be writable, C-contiguous
       arrays of x's dtype (ValueError naming them otherwise).
-    - NaN / inf anywhere in the inputs raises ValueError naming the argument.
+    - NaN / inf anywhere in the inputs raises ValueError naming the argument; so does a training batch
+      whose variance overflows the dtype (finite values near the dtype's max), before the running
+      statistics are touched.
 """
 
 from __future__ import annotations
@@ -157,6 +159,9 @@ def _batch_norm_view(x, weight, bias, running_mean, running_var, training, momen
         mean = np.empty(C, dtype=dt)
         var = np.empty(C, dtype=dt)
         _bn_stats(mean, var, x3)
+        if not np.isfinite(var).all():  # finite x whose squared deviations overflow x's dtype
+            c = int(np.argmin(np.isfinite(var)))
+            raise InputError(f"x: the batch variance of channel {c} overflows {dt} (values too large)")
         unbiased = var * dt.type(M / (M - 1))
         running_mean[...] = momentum * mean + (1.0 - momentum) * running_mean
         running_var[...] = momentum * unbiased + (1.0 - momentum) * running_var

@@ -6,7 +6,7 @@ Math (OpenPCDet `pcdet/utils/box_coder_utils.ResidualCoder`, 7-d, no extra code 
             t_dx = log(dx_g/dx_a), t_dy = log(dy_g/dy_a), t_dz = log(dz_g/dz_a), t_r = r_g - r_a
     decode: x = t_x·diag + x_a, y = t_y·diag + y_a, z = t_z·dz_a + z_a,
             dx = exp(t_dx)·dx_a, dy = exp(t_dy)·dy_a, dz = exp(t_dz)·dz_a, r = t_r + r_a
-    Sizes are clamped to >= 1e-5 before the logs in encode (as upstream).
+    Sizes are clamped to >= 1e-5 before the logs in encode (as upstream; negative sizes are rejected).
     Direction (AnchorHeadTemplate, DIR_OFFSET 0.78539, DIR_LIMIT_OFFSET 0, NUM_DIR_BINS 2):
         period = 2π / num_bins,
         r = limit_period(r - dir_offset, dir_limit_offset, period) + dir_offset + period · dir_label,
@@ -19,7 +19,9 @@ constants (upstream detaches anchors and RoIs). encode is used for targets only 
 limit_period / direction decoding are piecewise constant shifts: d r_out / d r_in = 1 (the floor is
 locally constant; at its jumps the sub-gradient is also 1).
 
-Edge rules: empty inputs give empty outputs; NaN/inf rejected; anchors need positive dx, dy, dz.
+Edge rules: empty inputs give empty outputs; NaN/inf rejected; anchors need positive dx, dy, dz;
+a size code whose exp overflows the dtype (decode) raises ValueError naming `encodings` (upstream
+would return inf).
 """
 
 from __future__ import annotations
@@ -100,6 +102,8 @@ def _check_anchors(anchors, dtype=None):
 def encode_boxes(boxes: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     """Regression targets (N, 7) of gt boxes (N, 7) relative to anchors (N, 7) (not differentiated)."""
     boxes = check_float("boxes", boxes, shape=(None, 7))
+    if boxes.size and (boxes[:, 3:6] < 0).any():
+        raise InputError(f"boxes: expected non-negative dx, dy, dz, got {boxes[:, 3:6].min()!r}")
     anchors = _check_anchors(anchors, boxes.dtype)
     if anchors.shape[0] != boxes.shape[0]:
         raise InputError(f"anchors: expected shape ({boxes.shape[0]}, 7), got {anchors.shape}")
@@ -116,6 +120,10 @@ def decode_boxes(encodings: np.ndarray, anchors: np.ndarray):
         raise InputError(f"anchors: expected shape ({encodings.shape[0]}, 7), got {anchors.shape}")
     out = np.empty_like(encodings)
     _decode_forward(out, np.ascontiguousarray(encodings), anchors)
+    if out.size and not np.isfinite(out).all():
+        bad = np.argwhere(~np.isfinite(out))[0]
+        raise InputError(f"encodings: decoding overflows at index {tuple(int(v) for v in bad)} "
+                         f"(value {encodings[tuple(bad)]!r}; exp of a size code exceeds the {out.dtype} range)")
     return out, DecodeCache(out, anchors)
 
 

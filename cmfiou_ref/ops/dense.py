@@ -33,8 +33,11 @@ with. The kernels are serial on purpose: with numpy's multi-threaded BLAS betwee
 parallel region per tile made the two thread pools wait on each other (10x slower on 2 cores).
 
 Edge rules:
-    - Zero-size inputs (B = 0, channels 0, empty spatial axes) give zero-size outputs and gradients.
-      A conv whose output would have a non-positive size raises ValueError naming `x`.
+    - Zero-size inputs (B = 0, channels 0; for linear / pooling / relu / concat any empty axis) give
+      zero-size outputs and gradients. A conv whose output would have a non-positive size (an empty
+      image without padding, say) raises ValueError naming `x`.
+    - conv_transpose2d: output_padding must be < stride (torch also allows stride <= output_padding <
+      dilation; refused here with a ValueError naming `output_padding`).
     - NaN / inf inputs raise ValueError naming the argument (every wrapper validates).
     - relu: the derivative at exactly 0 is 0 (dx = dout where x > 0, else 0), as torch.
     - max_pool: the gradient goes to the arg-max; on ties to the LOWEST index along the axis (torch's
@@ -101,7 +104,7 @@ def linear(x: np.ndarray, weight: np.ndarray, bias: Optional[np.ndarray] = None)
     if bias is not None:
         bias = check_float("bias", bias, shape=(weight.shape[0],), dtype=x.dtype)
     lead = x.shape[:-1]
-    x2 = x.reshape(-1, x.shape[-1])
+    x2 = x.reshape(int(np.prod(lead, dtype=np.int64)), x.shape[-1])  # explicit sizes: zero-size safe
     out = x2 @ weight.T
     if bias is not None:
         out += bias
@@ -112,7 +115,7 @@ def linear_backward(dout: np.ndarray, cache: LinearCache):
     """(dx (..., Ci), dweight (Co, Ci), dbias (Co,) or None) for dout (..., Co)."""
     co, ci = cache.weight.shape
     dout = check_float("dout", dout, shape=cache.lead_shape + (co,), dtype=cache.weight.dtype)
-    d2 = dout.reshape(-1, co)
+    d2 = dout.reshape(cache.x.shape[0], co)
     # forward: out[n, o] = sum_i x[n, i] * weight[o, i] + bias[o]
     dx = (d2 @ cache.weight).reshape(cache.lead_shape + (ci,))
     dweight = d2.T @ cache.x
@@ -150,7 +153,7 @@ def conv1x1(x: np.ndarray, weight: np.ndarray, bias: Optional[np.ndarray] = None
         bias = check_float("bias", bias, shape=(w2.shape[0],), dtype=x.dtype)
     B, Ci = x.shape[:2]
     spatial = x.shape[2:]
-    x3 = x.reshape(B, Ci, -1)
+    x3 = x.reshape(B, Ci, int(np.prod(spatial, dtype=np.int64)))  # explicit sizes: zero-size safe
     out = np.matmul(w2, x3)  # (B, Co, P)
     if bias is not None:
         out += bias[None, :, None]
@@ -628,6 +631,9 @@ def conv_transpose2d(x: np.ndarray, weight: np.ndarray, bias: Optional[np.ndarra
     oph, opw = _pair("output_padding", output_padding, 0)
     if oph >= max(g.sh, g.dh) or opw >= max(g.sw, g.dw):
         raise InputError(f"output_padding: expected < stride or dilation, got {(oph, opw)}")
+    if oph >= g.sh or opw >= g.sw:  # torch allows stride <= output_padding < dilation; not supported here
+        raise InputError(f"output_padding: {(oph, opw)} >= stride {(g.sh, g.sw)} (allowed by torch when below "
+                         f"the dilation) is not supported")
     B, _, H, W = x.shape
     ho = (H - 1) * g.sh - 2 * g.ph + g.dh * (kh - 1) + oph + 1
     wo = (W - 1) * g.sw - 2 * g.pw + g.dw * (kw - 1) + opw + 1
@@ -747,6 +753,8 @@ def dropout(x: np.ndarray, p: float, rng: Optional[np.random.Generator], trainin
     """
     x = check_float("x", x)
     p = check_scalar("p", p, low=0.0, high=1.0)
+    if not isinstance(training, (bool, np.bool_)):
+        raise InputError(f"training: expected a bool, got {training!r}")
     if not training or p == 0.0:
         return x.copy(), DropoutCache(None)
     rng = check_generator("rng", rng)

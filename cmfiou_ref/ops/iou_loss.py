@@ -46,7 +46,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .._jit import njit, pjit, prange
-from ..checks import InputError, check_float
+from ..checks import InputError, check_array, check_float
 from .iou3d import _check_boxes, _clip_in_frame, _scratch, _shoelace
 
 KINDS = {"iou": 0, "giou": 1, "diou": 2, "ciou": 3}
@@ -533,9 +533,7 @@ def bb_loss_backward(dloss: np.ndarray, cache: BBLossCache) -> np.ndarray:
 def bb_loss_reduced(pred_boxes, gt_boxes, fg_mask):
     """Upstream reduction: sum of bb_loss over fg pairs / (n_fg + 1); returns (scalar, cache)."""
     loss, c = bb_loss(pred_boxes, gt_boxes)
-    m = np.asarray(fg_mask).reshape(-1) > 0
-    if m.shape[0] != loss.shape[0]:
-        raise InputError(f"fg_mask: expected shape ({loss.shape[0]},), got {np.asarray(fg_mask).shape}")
+    m = check_array("fg_mask", np.asarray(fg_mask), shape=(loss.shape[0],)) > 0
     scale = (m / (m.sum() + 1.0)).astype(loss.dtype)
     return float((loss * scale).sum()), (c, scale)
 

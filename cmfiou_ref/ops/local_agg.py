@@ -154,18 +154,23 @@ def _local_aggregate_backward(dfeatures, dout, nbr):
 
 def _check_cells(cells, n=None):
     cells = check_array("cells", cells, shape=(n, 2), kind="iu")
-    cells = np.ascontiguousarray(cells, dtype=np.int64)
-    if cells.size and np.abs(cells).max() >= _CELL_LIMIT:
-        raise InputError(f"cells: expected |values| < 2**40, got {np.abs(cells).max()}")
-    return cells
+    _check_magnitude("cells", cells, _CELL_LIMIT, "2**40")
+    return np.ascontiguousarray(cells, dtype=np.int64)
+
+
+def _check_magnitude(name, a, limit, limit_text):
+    # on the caller's integer dtype, before any cast: a uint64 >= 2**63 would wrap to a negative
+    # int64, and np.abs(int64 min) is itself negative
+    if a.size:
+        hi, lo = int(a.max()), int(a.min())
+        if hi >= limit or lo <= -limit:
+            raise InputError(f"{name}: expected |values| < {limit_text}, got {hi if hi >= limit else lo}")
 
 
 def _check_taps(taps):
     taps = check_array("taps", taps, shape=(None, 2), kind="iu")
-    taps = np.ascontiguousarray(taps, dtype=np.int64)
-    if taps.size and np.abs(taps).max() >= _TAP_LIMIT:
-        raise InputError(f"taps: expected |offsets| < 2**16, got {np.abs(taps).max()}")
-    return taps
+    _check_magnitude("taps", taps, _TAP_LIMIT, "2**16")
+    return np.ascontiguousarray(taps, dtype=np.int64)
 
 
 def raster_neighbors(cells: np.ndarray, taps: np.ndarray) -> np.ndarray:

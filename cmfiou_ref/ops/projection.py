@@ -292,6 +292,13 @@ def img_to_lidar(u: np.ndarray, v: np.ndarray, depth: np.ndarray, P2: np.ndarray
     return rect_to_lidar(pts_rect, R0, Tr_velo_to_cam)
 
 
+def _positive_int(s) -> bool:
+    # a real number (not bool, str or None) that is a positive integer
+    if isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, float, np.integer, np.floating)):
+        return False
+    return bool(np.isfinite(s)) and float(s).is_integer() and s > 0
+
+
 def fov_mask(uv: np.ndarray, depth: np.ndarray, image_shape) -> np.ndarray:
     """bool (N,): 0 <= u < W, 0 <= v < H and depth >= 0 (OpenPCDet get_fov_flag).
 
@@ -303,7 +310,7 @@ def fov_mask(uv: np.ndarray, depth: np.ndarray, image_shape) -> np.ndarray:
     uv = check_array("uv", uv, shape=(None, 2), kind="f", finite=False)
     depth = check_array("depth", depth, shape=(uv.shape[0],), kind="f")
     shape = tuple(image_shape) if isinstance(image_shape, (tuple, list, np.ndarray)) else None
-    if shape is None or len(shape) != 2 or not all(float(s).is_integer() and s > 0 for s in shape):
+    if shape is None or len(shape) != 2 or not all(_positive_int(s) for s in shape):
         raise InputError(f"image_shape: expected (H, W) positive integers, got {image_shape!r}")
     H, W = int(shape[0]), int(shape[1])
     u, v = uv[:, 0], uv[:, 1]

@@ -48,7 +48,8 @@ Edge rules:
     - Duplicate sites are rejected (ValueError naming `indices` and the two rows): a sparse tensor here
       is a set of sites; merging duplicates (e.g. several voxels projecting onto one pixel) is the
       caller's job, with its own documented rule.
-    - batch_size * prod(spatial_shape) must stay below 2**62 (the linear key is int64).
+    - batch_size * prod(spatial_shape) must stay below 2**62 (the linear key is int64), and batch_size
+      and every spatial size at most 2**31 - 1 (sites are stored as int32).
 Non-differentiable (integer output).
 """
 
@@ -62,6 +63,7 @@ from .._jit import njit
 from ..checks import InputError, check_array, check_scalar
 
 _EMPTY = -1
+_INT32_MAX = 2 ** 31 - 1
 
 
 # ----------------------------------------------------------------------------- hash table
@@ -349,24 +351,30 @@ def check_sites(indices, spatial_shape, batch_size, name: str = "indices"):
 
     Returns (indices as int64 C-contiguous, spatial_shape tuple, batch_size, the site hash table).
     """
+    if (isinstance(spatial_shape, (str, bytes)) or np.ndim(spatial_shape) != 1
+            or any(isinstance(s, (str, bytes)) for s in spatial_shape)):
+        raise InputError(f"spatial_shape: expected a sequence of 2 or 3 ints, got {spatial_shape!r}")
     spatial_shape = tuple(int(check_scalar("spatial_shape", s, low=1, integer=True)) for s in spatial_shape)
     D = len(spatial_shape)
     if D not in (2, 3):
         raise InputError(f"spatial_shape: expected 2 or 3 axes, got {spatial_shape}")
-    batch_size = check_scalar("batch_size", batch_size, low=1, integer=True)
+    if max(spatial_shape) > _INT32_MAX:  # sites are stored as int32 (spconv's index dtype)
+        raise InputError(f"spatial_shape: expected sizes <= {_INT32_MAX} (int32 indices), got {spatial_shape}")
+    batch_size = check_scalar("batch_size", batch_size, low=1, high=_INT32_MAX, integer=True)
     if batch_size * float(np.prod(spatial_shape, dtype=np.float64)) >= 2.0 ** 62:
         raise InputError(f"spatial_shape: batch_size * prod(spatial_shape) must be < 2**62, "
                          f"got {batch_size} * {spatial_shape}")
     indices = check_array(name, indices, shape=(None, 1 + D), kind="iu")
-    idx = np.ascontiguousarray(indices, dtype=np.int64)
-    if idx.shape[0]:
+    if indices.shape[0]:
+        # bounds in the caller's dtype, before the int64 cast (a uint64 above 2**63 would wrap)
         highs = (batch_size,) + spatial_shape
-        lo, hi = idx.min(axis=0), idx.max(axis=0)
+        lo, hi = indices.min(axis=0), indices.max(axis=0)
         for a in range(1 + D):
             if lo[a] < 0 or hi[a] >= highs[a]:
                 axis = "batch" if a == 0 else f"spatial axis {a - 1}"
                 raise InputError(f"{name}: column {a} ({axis}) expected in [0, {highs[a]}), "
                                  f"got values in [{lo[a]}, {hi[a]}]")
+    idx = np.ascontiguousarray(indices, dtype=np.int64)
     keys, vals = _table(idx.shape[0])
     dup, first = _build_site_table(keys, vals, idx, np.asarray(spatial_shape, np.int64))
     if dup >= 0:
@@ -410,8 +418,8 @@ def build_rulebook(indices: np.ndarray, spatial_shape, batch_size: int, kernel_s
     Returns:
         The `Rulebook`; out_indices int32.
     """
-    D = len(tuple(spatial_shape))
     idx, in_shape, batch_size, (keys, vals) = check_sites(indices, spatial_shape, batch_size)
+    D = len(in_shape)
     k, s, p, d = _params(D, kernel_size, stride, padding, dilation)
     if subm:
         if any(kk % 2 == 0 for kk in k):

@@ -72,6 +72,8 @@ class SetAbstractionGrads(NamedTuple):
 
 
 def _check_mlp(mlp, ci, dtype):
+    if not isinstance(mlp, (tuple, list)):
+        raise InputError(f"mlp: expected a list of (weight, bias) pairs, got {type(mlp).__name__}")
     checked = []
     for layer, item in enumerate(mlp):
         if not isinstance(item, (tuple, list)) or len(item) != 2:

@@ -64,17 +64,27 @@ def _scatter_add_rows(out, block, rows):
 
 @njit
 def _gather_gemm_scatter(out, x, w_t, pair_x, pair_out, offset_start):
-    """out[pair_out] += x[pair_x] @ w_t[t] for each offset t, fused (for a short reduction axis)."""
+    """out[pair_out] += x[pair_x] @ w_t[t] for each offset t, fused (for a short reduction axis).
+
+    Like the GEMM path, each pair's dot product over ci is summed first (in the features' dtype) and
+    then added to the output row once: adding every product straight into the output row rounds at the
+    output's magnitude Ci times per pair, which in float32 was ~1.7x further from the float64 result
+    than spconv (up to 2.3e-5 on outputs ~30).
+    """
     # out: (N_out, Co), x: (N_x, Ci), w_t: (K, Ci, Co), pair_x / pair_out: (P,) int64, offset_start: (K + 1,)
     K, Ci, Co = w_t.shape
+    acc = np.empty(Co, out.dtype)
     for t in range(K):
         for p in range(offset_start[t], offset_start[t + 1]):
             i = pair_x[p]
             o = pair_out[p]
+            acc[:] = 0
             for ci in range(Ci):
                 v = x[i, ci]
                 for co in range(Co):
-                    out[o, co] += v * w_t[t, ci, co]
+                    acc[co] += v * w_t[t, ci, co]
+            for co in range(Co):
+                out[o, co] += acc[co]
 
 
 # Below this reduction length OpenBLAS sgemm on (P_t, Ci) @ (Ci, Co) blocks is slower than the fused loop

@@ -59,7 +59,9 @@ Edge rules:
       only mean_vfe has a backward.
     - N = 0 gives V = 0 (voxels (0, P, C)). NaN / inf in points: ValueError naming `points`.
     - Bad range (max <= min), voxel size <= 0, a grid axis of size 0, max_points_per_voxel < 1,
-      max_voxels < 0: ValueError naming the argument.
+      max_voxels < 0: ValueError naming the argument. A grid axis >= 2**31 (spconv's int32), or
+      a grid (times the number of batches) of >= 2**62 voxels, which would overflow the int64
+      voxel key: ValueError naming `voxel_size` (`batch_idx` when only the batches overflow it).
     - Determinism: the assignment is one serial pass in point order (an open-addressing hash of the
       linear voxel key, so memory is O(N), not O(grid)); results never depend on the thread count.
 """
@@ -234,7 +236,11 @@ def voxel_params(point_cloud_range, voxel_size):
         raise InputError(f"point_cloud_range: expected max > min on every axis, got {point_cloud_range!r}")
     # float32 subtract and divide, then std::round (spconv Point2VoxelCommon::calc_meta_data)
     quot = (r32[3:] - r32[:3]) / vs32
-    grid = np.array([_std_round(float(q)) for q in quot], dtype=np.int64)
+    grid_int = [_std_round(float(q)) for q in quot]
+    if max(grid_int) >= 2 ** 31:  # spconv keeps grid sizes in int32; also keeps np.int64 from overflowing
+        raise InputError(f"voxel_size: gives a grid {tuple(grid_int)} with an axis >= 2**31 for range "
+                         f"{point_cloud_range!r}")
+    grid = np.array(grid_int, dtype=np.int64)
     if (grid < 1).any():
         raise InputError(f"voxel_size: gives an empty grid {tuple(int(g) for g in grid)} for range {point_cloud_range!r}")
     return r32[:3].copy(), vs32, grid
@@ -268,7 +274,12 @@ def _assign(points, point_cloud_range, voxel_size, batch_idx, max_points, max_vo
         else:
             order = np.arange(n, dtype=np.int64)
     n_batches = int(batch.max()) + 1 if n else 1
-    if n_batches * int(np.prod(grid)) >= 2 ** 62:
+    # Python integers: np.prod of three int64 axes can wrap silently and let colliding keys through
+    n_cells = math.prod(int(g) for g in grid)
+    if n_cells >= 2 ** 62:
+        raise InputError(f"voxel_size: a grid {tuple(int(g) for g in grid)} of {n_cells} voxels overflows "
+                         f"int64 voxel keys")
+    if n_batches * n_cells >= 2 ** 62:
         raise InputError(f"batch_idx: {n_batches} batches of a grid {tuple(int(g) for g in grid)} overflow int64 voxel keys")
     points = np.ascontiguousarray(points)
     xyz32 = np.ascontiguousarray(points[:, :3], dtype=np.float32)

@@ -10,14 +10,17 @@ Layout of the .npz (cmfiou_ref.npz: deterministic bytes, np.load(allow_pickle=Fa
   (python, numpy, numba, cmfiou-ref), `param_names` (the state_dict order), `source` (where a converted
   checkpoint came from, or null), `extra`, and `arrays_sha256`: the sha256 over every non-header
   array (sorted keys; per key: the key, dtype, shape and raw bytes), so an edited array is detected
-  even when the zip itself is rewritten consistently.
+  even when the zip itself is rewritten consistently; and `header_sha256`: the sha256 of the header's
+  canonical JSON (sorted keys, without `header_sha256` itself), so an edited header (epoch, iteration,
+  optimiser scalars, RNG state, config) is detected too.
 
 Floats in the JSON are written with repr (shortest round-trip), so optimiser scalars and the RNG state
 come back bit-exact; arrays are stored raw. A round trip is bit-exact.
 
 Loading refuses (CheckpointError, a ValueError, naming the file): a file that is not a readable
 pickle-free npz (truncated, CRC error: NpzFormatError naming the file), a missing or unparsable
-header, a wrong format, a sha256 mismatch (tampered), and, when restoring into a model, every
+header, a wrong format, a sha256 mismatch of the arrays or of the header (tampered), and, when
+restoring into a model, every
 missing / unexpected / mis-shaped parameter by name. Nothing is modified unless every check passes.
 Writing goes through a temporary file and os.replace, so a crash mid-write leaves the previous
 checkpoint intact.
@@ -64,6 +67,13 @@ def arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:
         h.update(a.dtype.str.encode("ascii") + b"\0" + repr(tuple(a.shape)).encode("ascii") + b"\0")
         h.update(a.tobytes())
     return h.hexdigest()
+
+
+def header_digest(header: Mapping) -> str:
+    """sha256 of the header's canonical JSON (sorted keys, no NaN), `header_sha256` itself left out."""
+    body = {k: v for k, v in header.items() if k != "header_sha256"}
+    text = json.dumps(body, sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def _to_json_value(x):
@@ -157,6 +167,7 @@ def save_checkpoint(path: str, params, optimizer=None, *, config: Any = None, ep
         "arrays_sha256": arrays_digest(arrays),
     }
     try:
+        header["header_sha256"] = header_digest(header)
         text = json.dumps(header, sort_keys=True, allow_nan=False)
     except (TypeError, ValueError) as e:
         raise InputError(f"config/extra/source: the checkpoint header must be plain JSON ({e})") from e
@@ -182,11 +193,20 @@ def load_checkpoint(path: str) -> Checkpoint:
     if header.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format_version {header.get('format_version')!r}, "
                               f"this cmfiou-ref reads {FORMAT_VERSION}")
+    try:
+        hdigest = header_digest(header)
+    except (TypeError, ValueError) as e:  # NaN / Infinity smuggled into the JSON text
+        raise CheckpointError(f"{path}: the checkpoint header is not plain JSON ({e})") from e
+    if hdigest != header.get("header_sha256"):
+        raise CheckpointError(f"{path}: header checksum mismatch (header sha256 {hdigest}, header says "
+                              f"{header.get('header_sha256')}): the header was modified or damaged")
     digest = arrays_digest(arrays)
     if digest != header.get("arrays_sha256"):
         raise CheckpointError(f"{path}: checksum mismatch (arrays sha256 {digest}, header says "
                               f"{header.get('arrays_sha256')}): the file was modified or damaged")
     names = header.get("param_names", [])
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise CheckpointError(f"{path}: header param_names must be a list of names")
     stored = [k[len(_PARAM):] for k in arrays if k.startswith(_PARAM)]
     if sorted(names) != sorted(stored):
         raise CheckpointError(f"{path}: header param_names do not match the stored param/ arrays")
@@ -223,7 +243,7 @@ def restore_checkpoint(path: str, params: Params, optimizer=None, rng: Optional[
             raise CheckpointError(f"{path}: the checkpoint holds no optimiser state")
         try:
             optimizer.load_state(ck.optim_arrays, ck.header["optimizer"])
-        except (InputError, KeyError, TypeError) as e:
+        except (ValueError, KeyError, TypeError, AttributeError) as e:
             raise CheckpointError(f"{path}: optimiser state does not fit: {e}") from e
     params.load_state_dict(ck.params, strict=strict, cast=cast)
     if rng is not None:
@@ -232,4 +252,4 @@ def restore_checkpoint(path: str, params: Params, optimizer=None, rng: Optional[
 
 
 __all__ = ["CheckpointError", "Checkpoint", "NpzFormatError", "save_checkpoint", "load_checkpoint",
-           "restore_checkpoint", "rng_state", "set_rng_state", "arrays_digest"]
+           "restore_checkpoint", "rng_state", "set_rng_state", "arrays_digest", "header_digest"]

@@ -32,6 +32,14 @@ Mirrors OpenPCDet `tools/train_utils/optimization/` (upstream_spec.md §9):
   parameter L2 norms, every gradient scaled by min(1, max_norm / (total + 1e-6)); returns total.
   Deviation: a non-finite gradient raises InputError naming the parameter (torch would spread NaN).
 
+Upstream quirk, reproducible with `skip=upstream_unoptimised(params)`: OptimWrapper is built from
+the model's LEAF modules (OpenPCDet `flatten_model`), so a parameter registered directly on a module
+that has children is in no parameter group. In CMF-IoU that is nn.MultiheadAttention's own
+`att.in_proj_weight` / `att.in_proj_bias` (its child is out_proj): upstream never decays nor steps
+them (they keep their xavier-uniform / zero init), although clip_grad_norm_ (over model.parameters())
+still counts their gradients. `skip` names are left alone by Adam (no decay, no moments) and still
+enter the clipping norm. The default (skip nothing) trains them like every other weight.
+
 Optimiser state (moments, per-parameter step counts, current lr / beta1, the iteration) is exported as
 arrays plus a JSON-able dict, for train/checkpoint.py; a round trip is bit-exact.
 Float32 and float64 parameters are both supported; moments have the parameter's dtype; scalars are
@@ -121,6 +129,12 @@ def format_schedule(schedule: OneCycle, every: int = 1) -> str:
     return "\n".join(lines)
 
 
+def upstream_unoptimised(params: Params):
+    """The trainable names upstream's adam_onecycle never updates (see the module docstring):
+    nn.MultiheadAttention's `in_proj_weight` / `in_proj_bias` (names ending `.in_proj_weight` / `.in_proj_bias`)."""
+    return [n for n in params.trainable_names() if n.endswith((".in_proj_weight", ".in_proj_bias"))]
+
+
 def _check_grads(params: Params, grads: Mapping[str, Optional[np.ndarray]]) -> None:
     for name in params.trainable_names():
         g = grads.get(name)
@@ -154,17 +168,29 @@ def clip_grad_norm(params: Params, max_norm: float = 10.0, grads=None) -> float:
     return total
 
 
+def _check_skip(params: Params, skip) -> frozenset:
+    if isinstance(skip, str) or not isinstance(skip, (list, tuple, set, frozenset)) \
+            or not all(isinstance(n, str) for n in skip):
+        raise InputError(f"skip: expected a list of parameter names, got {skip!r}")
+    bad = [n for n in skip if n not in params or not params.info(n).trainable]
+    if bad:
+        raise InputError(f"skip: {bad[0]!r} is not a trainable parameter")
+    return frozenset(skip)
+
+
 class Adam:
     """fastai OptimWrapper over torch Adam (true_wd / bn_wd), see the module docstring.
 
-    Set `lr` and `beta1` before each `step()` (AdamOneCycle does it from the schedule).
+    Set `lr` and `beta1` before each `step()` (AdamOneCycle does it from the schedule). `skip`: trainable
+    names Adam leaves alone (no decay, no step), e.g. `upstream_unoptimised(params)`.
     """
 
     def __init__(self, params: Params, weight_decay: float = 0.01, betas=(0.9, 0.99), eps: float = 1e-8,
-                 true_wd: bool = True, bn_wd: bool = True, lr: float = 0.0):
+                 true_wd: bool = True, bn_wd: bool = True, lr: float = 0.0, skip=()):
         if not isinstance(params, Params):
             raise InputError(f"params: expected a cmfiou_ref.nn.params.Params, got {type(params).__name__}")
         self.params = params
+        self.skip = _check_skip(params, skip)
         self.weight_decay = check_scalar("weight_decay", weight_decay, low=0.0)
         self.beta1 = check_scalar("betas[0]", betas[0], low=0.0, high=1.0, high_inclusive=False)
         self.beta2 = check_scalar("betas[1]", betas[1], low=0.0, high=1.0, high_inclusive=False)
@@ -187,7 +213,7 @@ class Adam:
         lr = check_scalar("lr", self.lr, low=0.0)
         beta1 = check_scalar("beta1", self.beta1, low=0.0, high=1.0, high_inclusive=False)
         beta2, eps, wd = self.beta2, self.eps, self.weight_decay
-        names = params.trainable_names()
+        names = [n for n in params.trainable_names() if n not in self.skip]
         if self.true_wd:
             factor = 1 - wd * lr  # OptimWrapper: p.data.mul_(1 - wd * lr)
             for name in names:
@@ -228,11 +254,24 @@ class Adam:
     def state_json(self) -> dict:
         return {"lr": self.lr, "beta1": self.beta1, "beta2": self.beta2, "eps": self.eps,
                 "weight_decay": self.weight_decay, "true_wd": self.true_wd, "bn_wd": self.bn_wd,
-                "steps": dict(self.steps)}
+                "skip": sorted(self.skip), "steps": dict(self.steps)}
 
     def load_state(self, arrays: Mapping[str, np.ndarray], meta: Mapping) -> None:
-        """Restore from `state_arrays()` / `state_json()`; InputError naming any key that does not fit."""
-        steps = {str(k): int(v) for k, v in meta["steps"].items()}
+        """Restore from `state_arrays()` / `state_json()`; InputError naming any key that does not fit.
+
+        Every entry is parsed and checked before anything is assigned: a refused state changes nothing.
+        """
+        if not isinstance(meta, Mapping) or not isinstance(meta.get("steps"), Mapping):
+            raise InputError("optimizer state: expected a dict with a 'steps' mapping")
+        try:
+            steps = {str(k): int(v) for k, v in meta["steps"].items()}
+            scalars = {k: float(meta[k]) for k in ("lr", "beta1", "beta2", "eps", "weight_decay")}
+            flags = {k: bool(meta[k]) for k in ("true_wd", "bn_wd")}
+            skip = _check_skip(self.params, meta.get("skip", ()))
+        except KeyError as e:
+            raise InputError(f"optimizer state: missing entry {e}") from None
+        except (TypeError, ValueError) as e:
+            raise InputError(f"optimizer state: malformed entry ({e})") from None
         exp_avg, exp_avg_sq = {}, {}
         for name in steps:
             if name not in self.params or not self.params.info(name).trainable:
@@ -250,9 +289,10 @@ class Adam:
         if extra:
             raise InputError(f"optimizer state: unexpected array {extra[0]!r}")
         self.exp_avg, self.exp_avg_sq, self.steps = exp_avg, exp_avg_sq, steps
-        self.lr, self.beta1, self.beta2 = float(meta["lr"]), float(meta["beta1"]), float(meta["beta2"])
-        self.eps, self.weight_decay = float(meta["eps"]), float(meta["weight_decay"])
-        self.true_wd, self.bn_wd = bool(meta["true_wd"]), bool(meta["bn_wd"])
+        self.lr, self.beta1, self.beta2 = scalars["lr"], scalars["beta1"], scalars["beta2"]
+        self.eps, self.weight_decay = scalars["eps"], scalars["weight_decay"]
+        self.true_wd, self.bn_wd = flags["true_wd"], flags["bn_wd"]
+        self.skip = skip
 
 
 class AdamOneCycle:
@@ -261,23 +301,23 @@ class AdamOneCycle:
     def __init__(self, params: Params, total_steps: int, lr_max: float = 0.01, weight_decay: float = 0.01,
                  moms=(0.95, 0.85), div_factor: float = 10.0, pct_start: float = 0.4,
                  grad_norm_clip: Optional[float] = 10.0, beta2: float = 0.99, eps: float = 1e-8,
-                 true_wd: bool = True, bn_wd: bool = True):
+                 true_wd: bool = True, bn_wd: bool = True, skip=()):
         self.schedule = OneCycle(total_steps, lr_max, moms, div_factor, pct_start)
         self.grad_norm_clip = (None if grad_norm_clip is None
                                else check_scalar("grad_norm_clip", grad_norm_clip, low=0.0))
         # OneCycle.__init__ sets lr = low_lr, mom = moms[0] on the wrapper before the first step.
         self.adam = Adam(params, weight_decay, (self.schedule.moms[0], beta2), eps, true_wd, bn_wd,
-                         lr=self.schedule.low_lr)
+                         lr=self.schedule.low_lr, skip=skip)
         self.iteration = 0
 
     @classmethod
-    def from_config(cls, params: Params, optim_cfg: Mapping, total_steps: int) -> "AdamOneCycle":
+    def from_config(cls, params: Params, optim_cfg: Mapping, total_steps: int, skip=()) -> "AdamOneCycle":
         """From OpenPCDet OPTIMIZATION keys (OPTIMIZER adam_onecycle, LR, WEIGHT_DECAY, MOMS, DIV_FACTOR,
-        PCT_START, GRAD_NORM_CLIP)."""
+        PCT_START, GRAD_NORM_CLIP); `skip` as in Adam (e.g. `upstream_unoptimised(params)`)."""
         _require_onecycle(optim_cfg)
         return cls(params, total_steps, optim_cfg["LR"], optim_cfg.get("WEIGHT_DECAY", 0.0),
                    tuple(optim_cfg.get("MOMS", (0.95, 0.85))), optim_cfg.get("DIV_FACTOR", 10.0),
-                   optim_cfg.get("PCT_START", 0.4), optim_cfg.get("GRAD_NORM_CLIP", 10.0))
+                   optim_cfg.get("PCT_START", 0.4), optim_cfg.get("GRAD_NORM_CLIP", 10.0), skip=skip)
 
     @property
     def params(self) -> Params:
@@ -303,11 +343,22 @@ class AdamOneCycle:
                 "grad_norm_clip": self.grad_norm_clip, "adam": self.adam.state_json()}
 
     def load_state(self, arrays: Mapping[str, np.ndarray], meta: Mapping) -> None:
-        if meta.get("kind") != "adam_onecycle":
-            raise InputError(f"optimizer state: expected kind 'adam_onecycle', got {meta.get('kind')!r}")
-        if dict(meta["schedule"]) != self.schedule.to_json():
-            raise InputError(f"optimizer state: schedule {meta['schedule']} differs from this optimiser's "
+        """Restore from `state_arrays()` / `state_json()`; a refused state (InputError) changes nothing."""
+        if not isinstance(meta, Mapping) or meta.get("kind") != "adam_onecycle":
+            kind = meta.get("kind") if isinstance(meta, Mapping) else None
+            raise InputError(f"optimizer state: expected kind 'adam_onecycle', got {kind!r}")
+        if not isinstance(meta.get("schedule"), Mapping) or dict(meta["schedule"]) != self.schedule.to_json():
+            raise InputError(f"optimizer state: schedule {meta.get('schedule')} differs from this optimiser's "
                              f"{self.schedule.to_json()}")
-        self.adam.load_state(arrays, meta["adam"])
-        self.iteration = int(meta["iteration"])
-        self.grad_norm_clip = None if meta["grad_norm_clip"] is None else float(meta["grad_norm_clip"])
+        try:
+            iteration = int(meta["iteration"])
+            clip = None if meta["grad_norm_clip"] is None else float(meta["grad_norm_clip"])
+        except KeyError as e:
+            raise InputError(f"optimizer state: missing entry {e}") from None
+        except (TypeError, ValueError) as e:
+            raise InputError(f"optimizer state: malformed entry ({e})") from None
+        if not 0 <= iteration <= self.schedule.total_steps:
+            raise InputError(f"optimizer state: iteration {iteration} outside [0, {self.schedule.total_steps}]")
+        self.adam.load_state(arrays, meta.get("adam"))
+        self.iteration = iteration
+        self.grad_norm_clip = clip

@@ -1,5 +1,6 @@
 """Golden cases of ops.dense: linear, Conv2d (3x3 s1 / s2 as the BEV blocks), ConvTranspose2d
-(k2 s2 and k1 s1 as the deblocks), ReLU and max pooling over the sample axis.
+(k2 s2 and k1 s1 as the deblocks), ReLU and max pooling over the sample axis, and zero padding, mean
+pooling, concatenation and dropout (its mask from the case's Generator) in one exact case.
 
 The linear / conv cases run through BLAS (numpy matmul); OpenBLAS picks its GEMM kernel by CPU, and
 kernels may order a dot product differently, so those float64 cases are compared within the float64
@@ -79,3 +80,20 @@ def _relu_max_pool(rng, m, s, c):
     dout = rng.standard_normal(out.shape)
     dx = D.relu_backward(D.max_pool_backward(dout, pc), rc)
     return {"in/x": x, "in/dout": dout, "out/out": out, "out/argmax": pc.arg, "grad/x": dx}
+
+
+@register("dense", "pad_mean_pool_concat_dropout_f64", op="zero_pad2d+mean_pool+concat+dropout", seed=18,
+          params={"b": 2, "c": 3, "h": 3, "w": 4, "p": 0.25})
+def _pad_pool_concat_dropout(rng, b, c, h, w, p):
+    # ZeroPad2d(1) (the BEV block head), mean over the channel axis, concatenation with the padded map's
+    # column means, inverted dropout with the mask drawn from the case's Generator (rng.random(shape) >= p)
+    x = rng.standard_normal((b, c, h, w))
+    xp, pc = D.zero_pad2d(x, 1)
+    m, mc = D.mean_pool(xp, 1)  # (b, h + 2, w + 2)
+    col, cc = D.mean_pool(xp, 2)  # (b, c, w + 2)
+    cat, catc = D.concat([m, col], axis=1)  # (b, h + 2 + c, w + 2)
+    out, dc = D.dropout(cat, p, rng)
+    dout = rng.standard_normal(out.shape)
+    dm, dcol = D.concat_backward(D.dropout_backward(dout, dc), catc)
+    dx = D.zero_pad2d_backward(D.mean_pool_backward(dm, mc) + D.mean_pool_backward(dcol, cc), pc)
+    return {"in/x": x, "in/dout": dout, "out/out": out, "out/keep_scale": dc.scale_mask, "grad/x": dx}
