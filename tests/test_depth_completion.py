@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from cmfiou_ref.data import depth_completion as D
 from cmfiou_ref.data import synthetic as S
 from cmfiou_ref.data.kitti import KittiFormatError
+from tests._fuzz import write_corrupted
 
 
 @pytest.fixture(scope="module")
@@ -104,10 +105,7 @@ DEPTH_PNG = _depth_png_bytes()
 @settings(derandomize=True, max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(cut=st.integers(0, len(DEPTH_PNG)), pos=st.integers(0, len(DEPTH_PNG) - 1), byte=st.integers(0, 255))
 def test_fuzz_depth_png_corrupted(tmp_path, cut, pos, byte):
-    data = bytearray(DEPTH_PNG)
-    data[pos] = byte
-    p = tmp_path / "d.png"
-    p.write_bytes(bytes(data[:cut]))
+    p = write_corrupted(tmp_path / "d.png", DEPTH_PNG, pos, byte, cut)
     try:
         d = D.read_depth_png(p, expected_shape=(6, 7))
     except KittiFormatError as e:

@@ -9,6 +9,7 @@ from cmfiou_ref.data import kitti
 from cmfiou_ref.data.kitti import KittiFormatError, KittiObject
 
 from tests._kitti_paths import kitti_samples_dir
+from tests._fuzz import write_corrupted
 
 SAMPLES = kitti_samples_dir()
 needs_samples = pytest.mark.skipif(SAMPLES is None, reason="KITTI sample frames (../shared/data/kitti_samples) not found")
@@ -219,10 +220,7 @@ PNG = _png_bytes()
 @FUZZ
 @given(cut=st.integers(0, len(PNG)), pos=st.integers(0, len(PNG) - 1), byte=st.integers(0, 255))
 def test_fuzz_image_corrupted(tmp_path, cut, pos, byte):
-    data = bytearray(PNG)
-    data[pos] = byte
-    p = tmp_path / "i.png"
-    p.write_bytes(bytes(data[:cut]))
+    p = write_corrupted(tmp_path / "i.png", PNG, pos, byte, cut)
     try:
         img = kitti.read_image(p, expected_shape=(8, 9))
     except KittiFormatError as e:

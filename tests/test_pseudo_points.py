@@ -9,6 +9,7 @@ from cmfiou_ref.cli import main
 from cmfiou_ref.data import kitti, pseudo_points as PP
 from cmfiou_ref.data.kitti import KittiFormatError
 from cmfiou_ref.data.synthetic import default_calibration
+from tests._fuzz import write_corrupted
 
 
 def test_pseudo_points_back_project_exactly():
@@ -174,10 +175,7 @@ def test_pseudo_cli_on_a_synthetic_tree(tmp_path):
 def test_fuzz_velodyne_depth_corrupted(tmp_path, cut, pos, byte):
     good = tmp_path / "g.npy"
     PP.write_velodyne_depth(good, np.ones((3, 4), np.float32), np.ones((20, 9), np.float32))
-    data = bytearray(good.read_bytes())
-    data[pos % len(data)] = byte
-    p = tmp_path / "v.npy"
-    p.write_bytes(bytes(data[:cut]))
+    p = write_corrupted(tmp_path / "v.npy", good.read_bytes(), pos, byte, cut)
     try:
         a = PP.read_velodyne_depth(p)
     except KittiFormatError as e:
