@@ -72,7 +72,7 @@ def assert_within_bound(actual, desired, bound, name: str = "array"):
     if bad.any():
         b = np.broadcast_to(np.asarray(bound, dtype=np.float64), desired.shape)
         excess = np.where(bad, np.nan_to_num(err, nan=np.inf) - b, -np.inf)
-        worst = np.unravel_index(int(np.argmax(excess)), desired.shape) if desired.ndim else ()
+        worst = tuple(int(i) for i in np.unravel_index(int(np.argmax(excess)), desired.shape)) if desired.ndim else ()
         raise AssertionError(
-            f"{name}: {int(bad.sum())} of {desired.size} elements exceed the bound; worst at {tuple(worst)}: "
+            f"{name}: {int(bad.sum())} of {desired.size} elements exceed the bound; worst at {worst}: "
             f"|{actual[worst]!r} - {desired[worst]!r}| = {err[worst]:.3e} > bound {b[worst]:.3e}")
