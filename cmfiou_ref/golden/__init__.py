@@ -1,11 +1,13 @@
-"""Golden files: a registry of cases, a deterministic file format, the writer and the checker.
+"""Golden files: a registry of cases, a deterministic file format, the writer, the checker and the
+conformance runner for other implementations.
 
 One case = one `.npz` under `<root>/<family>/<case>.npz` with keys `in/<name>`, `out/<name>`,
-`grad/<name>` (gradients of sum(out * dout) for a stored random `in/dout`), plus one entry in
-`<root>/MANIFEST.json`. Each op family registers its cases in `cmfiou_ref/golden/cases/<family>.py`
-(auto-discovered) with `@register(...)` from `cmfiou_ref.golden.registry`.
+`grad/<name>` (gradients of sum(out * dout) for a stored `in/dout`) and, for a non-exact case,
+`bound/<out or grad key>`, plus one entry in `<root>/MANIFEST.json`. Each op family registers its
+cases in `cmfiou_ref/golden/cases/<family>.py` (auto-discovered) with `@register(...)` from
+`cmfiou_ref.golden.registry` (inputs and computation are separate functions; see its docstring).
 """
 
-from .registry import GoldenCase, register, all_cases, families, DEFAULT_TOLERANCES
+from .registry import GoldenCase, register, all_cases, families, find_case
 
-__all__ = ["GoldenCase", "register", "all_cases", "families", "DEFAULT_TOLERANCES"]
+__all__ = ["GoldenCase", "register", "all_cases", "families", "find_case"]

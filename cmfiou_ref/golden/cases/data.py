@@ -1,5 +1,16 @@
 """Golden cases of the data pipeline: box conversions, pseudo points, la_sampling2, depth completion,
-the synthetic scene ray caster (all small; no randomness inside the ops)."""
+the synthetic scene ray caster (all small; no randomness inside the ops).
+
+The box conversions and pseudo points go through ops.projection (R0 @ Tr in BLAS, the inverse in
+LAPACK): exact=False with the projection 'envelope' bound. la_sampling2 bins points by numpy's arccos /
+arctan (CPU-dispatched), so it is exact=False too, but its output is a selection of input rows: the
+inputs put every angle at least 10 % of a bin away from the bin edges (asserted), so every conforming
+implementation selects the same rows and the output compares exactly (model 'exact'). The depth
+completion runs OpenCV (SIMD dispatched by OpenCV itself): exact=False, its Gaussian blur bounded by
+the 'dot' model; the ray caster uses numba only: exact."""
+
+import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -7,55 +18,146 @@ from ...data import pseudo_points as PP
 from ...data.calib import boxes_camera_to_lidar, boxes_lidar_to_camera
 from ...data.depth_completion import complete_depth
 from ...data.synthetic import Ground, cast_rays, default_calibration
+from ..envelope import BOUND_C, Env, concat, margin_ok
+from ..inputs import sin_cos, unit_rows
+from ..bound_models import envelope_bounds
 from ..registry import register
+from .projection import env_affine, env_img_to_rect, env_rect_matrix, env_rect_to_lidar
+
+_WHY_PROJ = "ops.projection affine maps (BLAS R0 @ Tr, LAPACK inverse), first order"
 
 
-@register("data", "boxes_camera_lidar_f64", seed=1, params={"n": 6})
+def _calib(ins):
+    cal = default_calibration()
+    return replace(cal, P2=ins.get("in/P2", cal.P2), R0=ins.get("in/R0", cal.R0),
+                   V2C=ins.get("in/Tr_velo_to_cam", cal.V2C))
+
+
+def _compute_boxes(ins, **_):
+    cal = _calib(ins)
+    lid = boxes_camera_to_lidar(ins["in/boxes_camera"], cal)
+    return {"out/boxes_lidar": lid, "out/boxes_camera_back": boxes_lidar_to_camera(lid, cal)}
+
+
+def _bounds_boxes(ins, outs, **_):
+    R0, Tr = ins["in/R0"], ins["in/Tr_velo_to_cam"]
+    cam = Env(ins["in/boxes_camera"])
+    half = np.pi / 2
+    # camera [x, y, z, l, h, w, ry] -> LiDAR [x, y, z + h / 2, l, w, h, -ry - pi / 2]
+    xyz = env_rect_to_lidar(cam[:, 0:3], R0, Tr)
+    z = xyz[:, 2:3] + cam[:, 4:5] * 0.5
+    lid = concat([xyz[:, 0:2], z, cam[:, 3:4], cam[:, 5:6], cam[:, 4:5], -cam[:, 6:7] - half], axis=1)
+    # LiDAR [x, y, z, dx, dy, dz, heading] -> camera [rect(x, y, z - dz / 2), dx, dz, dy, -heading - pi / 2]
+    low = concat([lid[:, 0:2], lid[:, 2:3] - lid[:, 5:6] * 0.5], axis=1)
+    rect = env_affine(low, env_rect_matrix(R0, Tr, np.float64))
+    back = concat([rect, lid[:, 3:4], lid[:, 5:6], lid[:, 4:5], -lid[:, 6:7] - half], axis=1)
+    return envelope_bounds({"out/boxes_lidar": lid, "out/boxes_camera_back": back}, _WHY_PROJ)
+
+
+@register("data", "boxes_camera_lidar_f64", seed=1, params={"n": 6}, exact=False, compute=_compute_boxes,
+          bounds=_bounds_boxes)
 def _boxes(rng, n):
     cal = default_calibration()
     cam = np.concatenate([rng.uniform([-10, 1, 5], [10, 2, 50], (n, 3)), rng.uniform(0.5, 5, (n, 3)),
                           rng.uniform(-np.pi, np.pi, (n, 1))], axis=1)
-    lid = boxes_camera_to_lidar(cam, cal)
-    return {"in/boxes_camera": cam, "in/P2": cal.P2, "in/R0": cal.R0, "in/Tr_velo_to_cam": cal.V2C,
-            "out/boxes_lidar": lid, "out/boxes_camera_back": boxes_lidar_to_camera(lid, cal)}
+    return {"in/boxes_camera": cam, "in/P2": cal.P2, "in/R0": cal.R0, "in/Tr_velo_to_cam": cal.V2C}
 
 
-@register("data", "pseudo_points_f64", seed=2, params={"h": 4, "w": 5})
+def _compute_pseudo(ins, **_):
+    return {"out/pseudo": PP.pseudo_points_from_depth(ins["in/depth"], ins["in/image"], _calib(ins),
+                                                      dtype=np.float64)}
+
+
+def _bounds_pseudo(ins, outs, **_):
+    cal = _calib(ins)
+    v, u = np.nonzero(ins["in/depth"] > 0.01)
+    uf, vf, d = Env(u.astype(np.float64)), Env(v.astype(np.float64)), Env(ins["in/depth"][v, u])
+    xyz = env_rect_to_lidar(env_img_to_rect(uf, vf, d, Env(cal.P2)), cal.R0, cal.V2C)
+    rest = Env(outs["out/pseudo"][:, 3:])  # pixel, colour and tag columns: exact copies
+    return envelope_bounds({"out/pseudo": concat([xyz, rest], axis=1)}, _WHY_PROJ)
+
+
+@register("data", "pseudo_points_f64", seed=2, params={"h": 4, "w": 5}, exact=False, compute=_compute_pseudo,
+          bounds=_bounds_pseudo)
 def _pseudo(rng, h, w):
-    cal = default_calibration()
     depth = rng.uniform(2.0, 40.0, (h, w))
     depth[rng.random((h, w)) < 0.3] = 0.0
-    image = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
-    out = PP.pseudo_points_from_depth(depth, image, cal, dtype=np.float64)
-    return {"in/depth": depth, "in/image": image, "in/P2": cal.P2, "out/pseudo": out}
+    return {"in/depth": depth, "in/image": rng.integers(0, 256, (h, w, 3)).astype(np.uint8),
+            "in/P2": default_calibration().P2}
 
 
-@register("data", "la_sampling2_f64", seed=3, params={"n": 150})
+def _compute_la(ins, **_):
+    return {"out/points": PP.la_sampling2(ins["in/points"])}
+
+
+def _bounds_la(ins, outs, **_):
+    # the bins of every point are at least 10 % of a bin from the edges (the op's arccos / arctan err by
+    # a few ulp, ~1e-15 rad): every conforming implementation keeps the same rows, compared exactly
+    p = ins["in/points"]
+    for x, y, z in p:
+        r = math.sqrt(x * x + y * y + z * z)
+        for name, a in (("theta", math.acos(z / r)), ("phi", math.atan(y / x))):
+            f = (a + 5.0) / PP.LA_BIN
+            if not 0.05 < f - math.floor(f) < 0.95:
+                raise ValueError(f"la_sampling2 input: {name} = {a!r} is within 5 % of a bin edge")
+    why = "a selection of input rows; every angle >= 5 % of a bin from its edges"
+    return {"out/points": (np.zeros(outs["out/points"].shape), {"model": "exact", "why": why})}
+
+
+@register("data", "la_sampling2_f64", seed=3, params={"n": 150}, exact=False, compute=_compute_la, bounds=_bounds_la)
 def _la(rng, n):
-    # a cluster dense in angle so that several points share a 0.002 rad bin
-    theta = rng.uniform(1.52, 1.56, n)
-    phi = rng.uniform(-0.02, 0.02, n)
+    # a cluster dense in angle (5 x 5 bins of 0.002 rad) so that several points share a bin; each angle
+    # 10-90 % into its bin
+    theta = ((3270 + rng.integers(0, 5, n)) + rng.uniform(0.1, 0.9, n)) * PP.LA_BIN - 5.0
+    phi = ((2497 + rng.integers(0, 5, n)) + rng.uniform(0.1, 0.9, n)) * PP.LA_BIN - 5.0
     r = rng.uniform(5, 40, n)
-    pts = np.stack([r * np.sin(theta) * np.cos(phi), r * np.sin(theta) * np.sin(phi), r * np.cos(theta)], 1)
-    return {"in/points": pts, "out/points": PP.la_sampling2(pts)}
+    st, ct = sin_cos(theta)
+    sp, cp = sin_cos(phi)
+    return {"in/points": np.stack([r * st * cp, r * st * sp, r * ct], 1)}
 
 
-@register("data", "complete_depth_f32", seed=4, dtype="float32", params={"h": 24, "w": 32})
+def _compute_complete(ins, **_):
+    return {"out/dense": complete_depth(ins["in/sparse"])}
+
+
+def _bounds_complete(ins, outs, **_):
+    # OpenCV (its own SIMD dispatch): dilations, closing and the median are order statistics (exact);
+    # the 5 x 5 Gaussian blur is two 5-tap passes of positive weights over non-negative inverted depths,
+    # so sum|terms| = the blurred value g = 100 - out; one more rounding each for the float32 kernel
+    # weights and for out = 100 - g: e = (10 + 1) u g + u out.
+    out = outs["out/dense"].astype(np.float64)
+    if not (out > 0).all():
+        raise ValueError("complete_depth input: every pixel must be filled (no 0 = empty output pixel)")
+    g = 100.0 - out
+    u = 2.0 ** -24
+    e = 11 * u * g + u * out
+    margin_ok(g - 0.1, e, "complete_depth: blurred inverted depth vs the 0.1 validity threshold")
+    return {"out/dense": (BOUND_C * e, {"model": "dot", "c": BOUND_C, "n": 11,
+                                        "why": "OpenCV GaussianBlur (5 + 5 taps, positive weights) then 100 - g"})}
+
+
+@register("data", "complete_depth_f32", seed=4, dtype="float32", params={"h": 24, "w": 32}, exact=False,
+          compute=_compute_complete, bounds=_bounds_complete)
 def _complete(rng, h, w):
     sparse = np.zeros((h, w), np.float32)
     rows = np.arange(4, h, 4)
     sparse[rows[:, None], np.arange(w)[None, :]] = rng.uniform(5, 30, (len(rows), w)).astype(np.float32)
     sparse[rng.random((h, w)) < 0.4] = 0.0
-    return {"in/sparse": sparse, "out/dense": complete_depth(sparse)}
+    return {"in/sparse": sparse}
 
 
-@register("data", "cast_rays_f64", seed=5, params={"n": 64})
+_GROUND = Ground(-1.73, np.array([0.05, 0.03]), np.array([0.1, 0.02]), np.array([0.05, -0.1]),
+                 np.array([0.3, 1.0]), np.zeros((256, 256)))
+
+
+def _compute_cast(ins, **_):
+    t, hit, nrm, sil = cast_rays(np.zeros_like(ins["in/dirs"]), ins["in/dirs"], ins["in/boxes"], _GROUND)
+    return {"out/t": t, "out/hit_id": hit, "out/normal": nrm, "out/silhouette": sil}
+
+
+@register("data", "cast_rays_f64", seed=5, params={"n": 64}, compute=_compute_cast)
 def _cast(rng, n):
-    ground = Ground(-1.73, np.array([0.05, 0.03]), np.array([0.1, 0.02]), np.array([0.05, -0.1]),
-                    np.array([0.3, 1.0]), np.zeros((256, 256)))
     boxes = np.array([[10.0, 1.0, -1.0, 4.0, 1.6, 1.5, 0.3], [20.0, -3.0, -0.9, 0.8, 0.6, 1.7, -1.2]])
-    az = rng.uniform(-0.4, 0.4, n)
-    el = rng.uniform(-0.3, 0.05, n)
-    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
-    t, hit, nrm, sil = cast_rays(np.zeros_like(d), d, boxes, ground)
-    return {"in/dirs": d, "in/boxes": boxes, "out/t": t, "out/hit_id": hit, "out/normal": nrm, "out/silhouette": sil}
+    # directions within +-0.4 rad of azimuth, -0.3 .. 0.05 rad of elevation, normalised with sqrt only
+    d = np.stack([np.ones(n), rng.uniform(-0.42, 0.42, n), rng.uniform(-0.31, 0.05, n)], 1)
+    return {"in/dirs": unit_rows(d), "in/boxes": boxes}
