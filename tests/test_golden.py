@@ -34,7 +34,7 @@ def test_manifest_schema_and_sizes():
         man = json.load(f)
     assert man["cases"], "no golden cases"
     assert "IEEE basic operations" in man["exact_definition"] and "bound" in man["bound_rule"]
-    total = 0
+    total = n_bound_exact = 0
     for e in man["cases"]:
         assert {"op", "case", "file", "seed", "dtype", "params", "sha256", "exact", "arrays"} <= set(e)
         size = os.path.getsize(os.path.join(ROOT, e["file"]))
@@ -46,13 +46,30 @@ def test_manifest_schema_and_sizes():
                 continue
             assert info["why"], (e["file"], k)
             if info["compare"] == "bound":
-                assert not e["exact"] and info["model"] in ("dot", "envelope", "ulp", "exact"), (e["file"], k)
+                assert info["model"] in ("dot", "envelope", "ulp", "exact"), (e["file"], k)
                 assert info["bound"] == "bound/" + k and info["bound"] in keys, (e["file"], k)
+                assert info.get("golden_check") == ("bitwise" if e["exact"] else None), (e["file"], k)
                 if info["model"] == "dot":
                     assert info["c"] >= 2 and info["n"] >= 1, (e["file"], k)
+                n_bound_exact += e["exact"]
             else:
                 assert info["compare"] == "exact" and (e["exact"] or info["dtype"][0] in "iub"), (e["file"], k)
+                assert "bound/" + k not in keys, (e["file"], k)
     assert total < 20 << 20
+    assert n_bound_exact >= 80  # the exact cases' float arrays carry a bound for ports too
+
+
+def test_exact_cases_with_bounds_bound_every_float_array():
+    # an exact case that registers bounds() bounds every float output (conform's default comparison)
+    n = 0
+    for case in all_cases():
+        if not case.exact or case.bounds is None:
+            continue
+        ins, outs, bounds = _stored(case)
+        want = sorted(k for k, v in outs.items() if v.dtype.kind == "f")
+        assert sorted(bounds) == want, case.file
+        n += 1
+    assert n >= 25
 
 
 def test_every_case_has_inputs_and_outputs():
@@ -66,7 +83,7 @@ def test_every_case_has_inputs_and_outputs():
 def test_float32_goldens_lie_within_half_their_bound_of_float64():
     n = 0
     for case in all_cases():
-        if case.exact or case.dtype != "float32":
+        if case.dtype != "float32":
             continue
         ins, outs, bounds = _stored(case)
         ref = case.run(_float64_inputs(ins))
@@ -74,7 +91,7 @@ def test_float32_goldens_lie_within_half_their_bound_of_float64():
             err = np.abs(outs[k].astype(np.float64) - ref[k])
             assert (err <= 0.5 * b).all(), (case.file, k, float((err / np.where(b > 0, b, 1)).max()))
             n += 1
-    assert n >= 10
+    assert n >= 30
 
 
 _FORBIDDEN = {"normal", "standard_normal", "exponential", "exp", "expm1", "log", "log1p", "log2", "log10", "sin",

@@ -2,9 +2,9 @@
 conformance runner for other implementations.
 
 One case = one `.npz` under `<root>/<family>/<case>.npz` with keys `in/<name>`, `out/<name>`,
-`grad/<name>` (gradients of sum(out * dout) for a stored `in/dout`) and, for a non-exact case,
-`bound/<out or grad key>`, plus one entry in `<root>/MANIFEST.json`. Each op family registers its
-cases in `cmfiou_ref/golden/cases/<family>.py` (auto-discovered) with `@register(...)` from
+`grad/<name>` (gradients of sum(out * dout) for a stored `in/dout`) and, for a non-exact case and an
+exact case that derives one, `bound/<out or grad key>`, plus one entry in `<root>/MANIFEST.json`.
+Each op family registers its cases in `cmfiou_ref/golden/cases/<family>.py` (auto-discovered) with `@register(...)` from
 `cmfiou_ref.golden.registry` (inputs and computation are separate functions; see its docstring).
 """
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..testing.bounds import dot_bound
-from .envelope import BOUND_C, Env
+from .envelope import BOUND_C, LIBM_ULPS, Env
 
 
 def abs_inputs(ins):
@@ -25,8 +25,15 @@ def dot_bounds(compute, ins, params, n: dict, dtype, why: str, c: float = 2.0) -
 
 
 def envelope_bounds(envs: dict, why: str) -> dict:
-    """'envelope' model: BOUND_C * e for each key's Env (see golden.envelope)."""
+    """'envelope' model: BOUND_C * e for each key's Env (see golden.envelope); "LIBM_ULPS" in `why` is
+    written as its value (the transcendentals' stated ulp allowance)."""
+    why = why.replace("LIBM_ULPS", f"{LIBM_ULPS:g}")
     return {k: (e.bound(), {"model": "envelope", "c": BOUND_C, "why": why}) for k, e in envs.items()}
+
+
+def exact_bound(arr, why: str):
+    """'exact' model (bound 0): a selection / copy / routing of stored input values, no rounding at all."""
+    return np.zeros(np.shape(arr)), {"model": "exact", "why": why}
 
 
 def env_inputs(ins, dtype):

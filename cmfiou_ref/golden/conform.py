@@ -4,9 +4,11 @@ Adapter protocol: a callable `run(op, case, params, inputs, grads) -> dict`, nam
 (the current folder is importable), called once per case with the manifest's op and case names, the
 case's params (a dict), its stored inputs {"in/<name>": ndarray} and the list of gradient keys asked
 for ["grad/<name>", ...]; it returns {"out/<name>": ndarray, ...} plus the asked gradients (extra
-keys are ignored). Each returned array is compared with the golden one: integer / bool arrays and the
-float arrays of exact cases must be identical, the float arrays of non-exact cases must satisfy
-|yours - golden| <= bound element-wise (bound/<key> in the case file). The report names per case and
+keys are ignored). Each returned array is compared with the golden one: integer / bool arrays must be
+identical; a float array with a stored bound (bound/<key>: every float array of the non-exact cases and
+of the exact cases that derive one) must satisfy |yours - golden| <= bound element-wise; a float array
+without one must be bit-identical. `bitwise_exact=True` (`--bitwise-exact`, for a port that claims the
+same IEEE operation sequence) demands the float arrays of exact cases bit for bit instead. The report names per case and
 array pass / fail, the max |error|, the bound at the worst element, the worst element and error/bound.
 """
 
@@ -43,7 +45,7 @@ def load_adapter(spec: str) -> Callable:
     return fn
 
 
-def conform(adapter: Callable, golden: str, only: Optional[List[str]] = None) -> dict:
+def conform(adapter: Callable, golden: str, only: Optional[List[str]] = None, bitwise_exact: bool = False) -> dict:
     """Run `adapter` on every case of the golden tree `golden` (or the `only` families): the report dict."""
     man = read_manifest(golden)
     entries = [e for e in man["cases"] if not only or e["family"] in only]
@@ -72,12 +74,13 @@ def conform(adapter: Callable, golden: str, only: Optional[List[str]] = None) ->
                 rec["arrays"].append({"key": k, "pass": False, "max_error": None, "bound": None, "worst": None,
                                       "ratio": None, "why": "missing from the adapter's result"})
                 continue
-            b = None if e["exact"] or outs[k].dtype.kind != "f" else bounds.get(k)
+            b = None if (bitwise_exact and e["exact"]) or outs[k].dtype.kind != "f" else bounds.get(k)
             rec["arrays"].append(compare(k, np.asarray(got[k]), outs[k], b))
         rec["pass"] = all(a["pass"] for a in rec["arrays"])
         cases.append(rec)
     failed = [c for c in cases if not c["pass"]]
-    return {"golden": golden, "n_cases": len(cases), "n_failed": len(failed), "pass": not failed, "cases": cases}
+    return {"golden": golden, "n_cases": len(cases), "n_failed": len(failed), "pass": not failed,
+            "bitwise_exact": bool(bitwise_exact), "cases": cases}
 
 
 def format_report(report: dict, verbose: bool = False) -> str:
@@ -94,7 +97,8 @@ def format_report(report: dict, verbose: bool = False) -> str:
             worst = "-" if a["worst"] is None else str(tuple(a["worst"]))
             lines.append(f"    {'pass' if a['pass'] else 'FAIL'} {a['key']:28s} max|err| {err}  bound {bnd}  "
                          f"worst {worst}" + (f"  {a['why']}" if a["why"] else ""))
-    lines.append(f"{report['n_cases'] - report['n_failed']} of {report['n_cases']} cases pass")
+    mode = "exact cases bit for bit (--bitwise-exact)" if report.get("bitwise_exact") else "within the stored bounds"
+    lines.append(f"{report['n_cases'] - report['n_failed']} of {report['n_cases']} cases pass ({mode})")
     return "\n".join(lines)
 
 

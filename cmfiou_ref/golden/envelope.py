@@ -28,6 +28,7 @@ import numpy as np
 from ..testing.bounds import unit_roundoff
 
 BOUND_C = 2.05
+LIBM_ULPS = 4.0  # stated allowance of a transcendental (libm, numba's scalar math, numpy SIMD: <= 4 ulp)
 
 
 def _v(x):
@@ -110,6 +111,37 @@ class Env:
         z = np.cos(self.v)
         return self._new(z, np.abs(np.sin(self.v)) * self.e + ulps * 2.0 * self.u * np.abs(z))
 
+    def log(self, ulps):
+        z = np.log(self.v)
+        return self._new(z, self.e / np.abs(self.v) + ulps * 2.0 * self.u * np.abs(z))
+
+    def log1p(self, ulps):
+        z = np.log1p(self.v)
+        return self._new(z, self.e / np.abs(1.0 + self.v) + ulps * 2.0 * self.u * np.abs(z))
+
+    def atan(self, ulps):
+        z = np.arctan(self.v)
+        return self._new(z, self.e / (1.0 + self.v * self.v) + ulps * 2.0 * self.u * np.abs(z))
+
+    def pow(self, t, ulps):
+        """x ** t for x > 0 and a real exponent t (an Env or a number) through libm pow."""
+        tv, te = _v(t), _e(t)
+        z = self.v ** tv
+        e = np.abs(tv) * self.v ** (tv - 1.0) * self.e
+        if np.any(te):  # an exponent with an error of its own: d(x^t)/dt = x^t log x
+            e = e + np.abs(z * np.log(self.v)) * te
+        return self._new(z, e + ulps * 2.0 * self.u * np.abs(z))
+
+    def atan2(self, x, ulps):
+        """atan2(self, x) (y = self) through libm, a stated ulp allowance."""
+        xv, xe = _v(x), _e(x)
+        z = np.arctan2(self.v, xv)
+        r2 = self.v * self.v + xv * xv
+        return self._new(z, (np.abs(xv) * self.e + np.abs(self.v) * xe) / r2 + ulps * 2.0 * self.u * np.abs(z))
+
+    def abs(self):
+        return self._new(np.abs(self.v), self.e)
+
     def powi(self, t: int, ulps):
         """x ** t for an integer t >= 1 through libm pow (a stated ulp allowance)."""
         z = self.v ** t
@@ -146,6 +178,13 @@ class Env:
 
     def bound(self):
         return BOUND_C * self.e
+
+
+def select(mask, a: Env, b: Env) -> Env:
+    """mask ? a : b element-wise (a branch fixed by exact inputs or asserted by margin_ok)."""
+    out = a._new(np.where(mask, a.v, b.v), np.where(mask, a.e, b.e))
+    out.u = max(a.u, b.u)
+    return out
 
 
 def concat(parts, axis):

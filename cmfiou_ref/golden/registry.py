@@ -23,9 +23,12 @@ A case is two functions, registered together:
   CPU-dispatched numpy transcendental ufunc (exp, log, sin, cos, arctan2, power, ...) is exact=False.
 - `bounds(ins, outs, **params) -> {"out/<name>": (bound_array, model_dict)}` is required for an
   exact=False case, for every float out/ and grad/ array: the element-wise bound on the difference
-  of any two conforming implementations (see `golden.bounds`); `model_dict` says which model applies
-  ("dot", "envelope", "ulp" or "exact") with its constants and reason. Integer / bool arrays are
-  always compared exactly (no bound). The bound is stored in the case file as `bound/<key>`.
+  of any two conforming implementations (see `golden.bound_models`); `model_dict` says which model
+  applies ("dot", "envelope", "ulp" or "exact") with its constants and reason. Integer / bool arrays
+  are always compared exactly (no bound). The bound is stored in the case file as `bound/<key>`.
+  An exact=True case should give `bounds=` too (same rules, every float array): `golden --check`
+  still demands its outputs bit for bit (the x86-64 promise), while `cmfiou-ref conform` compares a
+  port (another order, FMA, a GPU) against the bound; without `bounds=` conform demands bit equality.
 
 The family is the folder under validation/golden/; `op` defaults to the family; (op, name) must be
 unique (`cmfiou-ref conform` adapters are called with them). `cmfiou-ref golden --out DIR --only FAMILY`
@@ -91,8 +94,8 @@ class GoldenCase:
         return outs
 
     def run_bounds(self, ins, outs) -> Dict[str, Tuple[np.ndarray, dict]]:
-        """{key: (bound array (float64, the key's shape), model)} for every float output of a non-exact case."""
-        if self.exact:
+        """{key: (bound array (float64, the key's shape), model)} for every float output ({} when no bounds=)."""
+        if self.bounds is None:  # only an exact case may have none (register() enforces it)
             return {}
         got = self.bounds(ins, outs, **self.params)
         want = sorted(k for k, a in outs.items() if a.dtype.kind == "f")

@@ -1,7 +1,8 @@
 """Write golden cases and check a golden tree (MANIFEST.json + one .npz per case).
 
-A case file holds `in/<name>` (the inputs), `out/<name>` and `grad/<name>` (computed from them) and,
-for a non-exact case, `bound/<out or grad key>` (the element-wise bound, float64). The check
+A case file holds `in/<name>` (the inputs), `out/<name>` and `grad/<name>` (computed from them) and
+`bound/<out or grad key>` (the element-wise bound, float64) for every float array of a non-exact case
+and of an exact case that registers bounds (what a port with another operation order is held to). The check
 recomputes every output from the *stored* inputs, and separately regenerates the inputs and demands
 them bit-identical to the stored ones, so an input drift can neither hide nor cause an output mismatch.
 """
@@ -28,11 +29,14 @@ EXACT_DEFINITION = (
     "scalar libm calls, the same on every x86-64 CPU), bit-identical across x86-64 CPUs. exact: false "
     "cases go through BLAS / LAPACK or a CPU-dispatched numpy transcendental ufunc: they are "
     "bit-identical for any thread count on one machine only, and every float output has a stored "
-    "element-wise bound (bound/<key>). Golden inputs are CPU-independent for every case (integer-based "
+    "element-wise bound (bound/<key>). Exact cases store the same kind of bound for their float arrays: "
+    "`golden --check` still demands them bit for bit, `cmfiou-ref conform` compares a port against the "
+    "bound (`--bitwise-exact`: bit for bit). A bound array is a derived float64 quantity, not part of "
+    "the bit-identical promise. Golden inputs are CPU-independent for every case (integer-based "
     "Generator draws and basic arithmetic only).")
 
 BOUND_RULE = (
-    "A non-exact float array conforms when |yours - golden| <= bound element-wise (bound stored as "
+    "A float array with a stored bound conforms when |yours - golden| <= bound element-wise (bound stored as "
     "bound/<key> in the case file). Models: 'dot' = c * gamma_n * sum|terms| (gamma_n = n u / (1 - n u), "
     "u the unit roundoff of the dtype, sum|terms| from the same computation on absolute values); "
     "'envelope' = c * e with e the first-order running rounding-error envelope of the computation "
@@ -93,8 +97,8 @@ def compare(key: str, yours: np.ndarray, golden: np.ndarray, bound: Optional[np.
 
 
 def reference_problems(case: GoldenCase, ins, outs, bounds) -> List[str]:
-    """A float32 non-exact case: each output must lie within half its bound of the float64 run."""
-    if case.exact or case.dtype != "float32":
+    """A float32 case with bounds: each output must lie within half its bound of the float64 run."""
+    if case.dtype != "float32" or not bounds:
         return []
     ref = case.run(_float64_inputs(ins))
     problems = []
@@ -137,13 +141,15 @@ def manifest_entry(case: GoldenCase, arrays: dict, models: dict, sha: str) -> di
             if a.dtype.kind in "iub":
                 info["compare"] = "exact"
                 info["why"] = "integer / bool array"
-            elif case.exact:
+            elif key not in models:
                 info["compare"] = "exact"
-                info["why"] = "exact case: IEEE basic operations in a fixed order"
+                info["why"] = "exact case without a derived bound: IEEE basic operations in a fixed order"
             else:
                 info["compare"] = "bound"
                 info["bound"] = "bound/" + key
                 info.update(models[key])
+                if case.exact:
+                    info["golden_check"] = "bitwise"
         entry["arrays"][key] = info
     return entry
 
@@ -209,7 +215,7 @@ def check_case(case: GoldenCase, path: str, stats: Optional[list] = None) -> Lis
         problems.append(f"{case.file}: output keys differ: {sorted(set(mine) ^ set(outs))}")
     for k in sorted(set(mine) & set(outs)):
         b = None if case.exact or outs[k].dtype.kind != "f" else bounds.get(k)
-        if not case.exact and outs[k].dtype.kind == "f" and b is None:
+        if (not case.exact or case.bounds is not None) and outs[k].dtype.kind == "f" and k not in bounds:
             problems.append(f"{case.file}: {k} has no stored bound/{k}")
             continue
         r = compare(k, mine[k], outs[k], b)

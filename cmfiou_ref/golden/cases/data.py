@@ -7,7 +7,11 @@ arctan (CPU-dispatched), so it is exact=False too, but its output is a selection
 inputs put every angle at least 10 % of a bin away from the bin edges (asserted), so every conforming
 implementation selects the same rows and the output compares exactly (model 'exact'). The depth
 completion runs OpenCV (SIMD dispatched by OpenCV itself): exact=False, its Gaussian blur bounded by
-the 'dot' model; the ray caster uses numba only: exact."""
+the 'dot' model; the ray caster uses numba only: exact. Its bound for a port ('envelope'): the slab
+intersection of the box hits term by term (cos / sin LIBM_ULPS ulp) and, for a ground hit, the Newton
+stopping rule |f(t)| < 1e-9 plus the rounding of f over |f'(t)| (each implementation is that close to
+the root), propagated into the normal; every branch (bounding sphere, entry axis, hit / miss, nearest
+hit, the entry face's side) is asserted away from its switch point by more than the bound."""
 
 import math
 from dataclasses import replace
@@ -18,7 +22,7 @@ from ...data import pseudo_points as PP
 from ...data.calib import boxes_camera_to_lidar, boxes_lidar_to_camera
 from ...data.depth_completion import complete_depth
 from ...data.synthetic import Ground, cast_rays, default_calibration
-from ..envelope import BOUND_C, Env, concat, margin_ok
+from ..envelope import BOUND_C, LIBM_ULPS, Env, concat, margin_ok
 from ..inputs import sin_cos, unit_rows
 from ..bound_models import envelope_bounds
 from ..registry import register
@@ -155,7 +159,104 @@ def _compute_cast(ins, **_):
     return {"out/t": t, "out/hit_id": hit, "out/normal": nrm, "out/silhouette": sil}
 
 
-@register("data", "cast_rays_f64", seed=5, params={"n": 64}, compute=_compute_cast)
+def env_ground(x: Env, y: Env):
+    # the envelope of synthetic._ground_f: g, dg/dx, dg/dy at (x, y)
+    g, gx, gy = Env(_GROUND.z0), Env(0.0), Env(0.0)
+    for a_, kx, ky, ph in zip(_GROUND.amp, _GROUND.kx, _GROUND.ky, _GROUND.phase):
+        a = (x * kx + y * ky) + ph
+        g = g + a.sin(LIBM_ULPS) * a_
+        cc = a.cos(LIBM_ULPS) * a_
+        gx, gy = gx + cc * kx, gy + cc * ky
+    return g, gx, gy
+
+
+def env_ground_newton(d):
+    # the golden run's ground parameter (the same Newton iteration in Python floats, for the margins)
+    t, f, gx, gy = (_GROUND.z0 - 0.0) / d[2], 1.0, 0.0, 0.0
+    for _ in range(8):
+        g, gx, gy = (v.v.item() for v in env_ground(Env(t * d[0]), Env(t * d[1])))
+        f = t * d[2] - g
+        if abs(f) < 1e-9:
+            break
+        t -= f / (d[2] - gx * d[0] - gy * d[1])
+    return t, f
+
+
+def _bounds_cast(ins, outs, **_):
+    from ...data.synthetic import MAX_RANGE
+
+    dirs, boxes = ins["in/dirs"], ins["in/boxes"]
+    n, m = dirs.shape[0], boxes.shape[0]
+    t_v, t_e, n_v, n_e = np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3))
+    bx = [[Env(boxes[j, a]) for a in range(7)] for j in range(m)]
+    cs = [b[6].cos(LIBM_ULPS) for b in bx]
+    sn = [b[6].sin(LIBM_ULPS) for b in bx]
+    rad2 = [((b[3].powi(2, LIBM_ULPS) + b[4].powi(2, LIBM_ULPS)) + b[5].powi(2, LIBM_ULPS)) * 0.25 for b in bx]
+    for i in range(n):
+        where = f"cast_rays ray {i}"
+        d = [Env(dirs[i, a]) for a in range(3)]
+        dd = (d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]
+        hits = []  # (t, normal, id) in the kernel's order: boxes 0..m-1, then the ground
+        for j in range(m):
+            p = [0.0 - bx[j][a] for a in range(3)]
+            pd = (p[0] * d[0] + p[1] * d[1]) + p[2] * d[2]
+            lhs = ((p[0] * p[0] + p[1] * p[1]) + p[2] * p[2]) - pd * pd / dd
+            margin_ok(lhs.v - rad2[j].v, lhs.e + rad2[j].e, f"{where}: bounding sphere of box {j}")
+            if lhs.v > rad2[j].v:
+                continue
+            c, s = cs[j], sn[j]
+            lp = (c * p[0] + s * p[1], -s * p[0] + c * p[1], p[2])
+            ld = (c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2])
+            tmin, tmax, axis = None, None, -1
+            for a in range(3):
+                h = 0.5 * boxes[j, 3 + a]
+                margin_ok(np.abs(ld[a].v) - 1e-12, ld[a].e, f"{where}: box {j} axis {a} parallel test")
+                t1, t2 = (-h - lp[a]) / ld[a], (h - lp[a]) / ld[a]
+                if t1.v > t2.v:
+                    t1, t2 = t2, t1
+                if tmin is None or t1.v > tmin.v:
+                    if tmin is not None:
+                        margin_ok(t1.v - tmin.v, t1.e + tmin.e, f"{where}: box {j} entry axis")
+                    tmin, axis = t1, a
+                elif tmin is not None:
+                    margin_ok(t1.v - tmin.v, t1.e + tmin.e, f"{where}: box {j} entry axis")
+                if tmax is not None:
+                    margin_ok(t2.v - tmax.v, t2.e + tmax.e, f"{where}: box {j} exit axis")
+                if tmax is None or t2.v < tmax.v:
+                    tmax = t2
+            margin_ok(tmax.v - tmin.v, tmax.e + tmin.e, f"{where}: box {j} hit / miss")
+            margin_ok(tmin.v - 1e-6, tmin.e, f"{where}: box {j} behind the origin")
+            if tmax.v < tmin.v or tmin.v <= 1e-6:
+                continue
+            margin_ok(ld[axis].v, ld[axis].e, f"{where}: box {j} entry face side")
+            sgn = -1.0 if ld[axis].v > 0 else 1.0
+            l0, l1 = (sgn if axis == 0 else 0.0), (sgn if axis == 1 else 0.0)
+            hits.append((tmin, [c * l0 - s * l1, s * l0 + c * l1, Env(sgn if axis == 2 else 0.0)], j))
+        if dirs[i, 2] < -1e-9:
+            t, f = env_ground_newton(dirs[i])
+            if abs(f) < 1e-6 and t > 1e-6:
+                g, gx, gy = env_ground(Env(t) * d[0], Env(t) * d[1])
+                fe = (Env(t) * d[2] - g).e  # the rounding of f at t (origin z = 0)
+                slope = abs(dirs[i, 2] - gx.v * dirs[i, 0] - gy.v * dirs[i, 1])
+                te = Env(t, (1e-9 + fe) / slope)  # within the stopping tolerance of the root
+                g, gx, gy = env_ground(te * d[0], te * d[1])
+                norm = ((gx * gx + gy * gy) + 1.0).sqrt()
+                hits.append((te, [-gx / norm, -gy / norm, 1.0 / norm], m))
+        best_t, best = MAX_RANGE, None
+        for tt, nrm, j in hits:
+            margin_ok(tt.v - best_t, tt.e + (best.e if best is not None else 0.0), f"{where}: nearest hit ({j})")
+            if tt.v < best_t:
+                best_t, best, best_n = tt.v, tt, nrm
+        if best is not None:
+            t_v[i], t_e[i] = best.v, best.e
+            n_v[i], n_e[i] = [v.v for v in best_n], [v.e for v in best_n]
+    if not np.array_equal(np.where(outs["out/t"] > 0, 1, 0), np.where(t_v > 0, 1, 0)):
+        raise ValueError("cast_rays bound: the hit pattern differs from the golden run")
+    return envelope_bounds({"out/t": Env(t_v, t_e), "out/normal": Env(n_v, n_e)},
+                           "slab intersection (cos / sin LIBM_ULPS ulp), ground: Newton tolerance 1e-9 / |f'|")
+
+
+@register("data", "cast_rays_f64", seed=5, params={"n": 64}, compute=_compute_cast, bounds=_bounds_cast)
 def _cast(rng, n):
     boxes = np.array([[10.0, 1.0, -1.0, 4.0, 1.6, 1.5, 0.3], [20.0, -3.0, -0.9, 0.8, 0.6, 1.7, -1.2]])
     # directions within +-0.4 rad of azimuth, -0.3 .. 0.05 rad of elevation, normalised with sqrt only

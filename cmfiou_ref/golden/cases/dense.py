@@ -5,13 +5,16 @@ pooling, concatenation and dropout (its mask from a Generator of its own) in one
 The linear / conv cases run through BLAS (numpy matmul; OpenBLAS picks its GEMM kernel by CPU and may
 order a dot product differently), so they are exact=False with the 'dot' bound: every output and
 gradient is a sum of products of one input and one weight, and the same computation on absolute
-values gives sum|terms|. The ReLU / max-pool and pad / pool / dropout cases use no BLAS: exact."""
+values gives sum|terms|. The ReLU / max-pool and pad / pool / dropout cases use no BLAS: exact; their
+bounds for a port: ReLU + max pooling select stored values and route dout ('exact', 0); the pad / mean /
+concat / dropout chain is a few sums, divisions and products ('envelope')."""
 
 import numpy as np
 
 from ...ops import dense as D
 from ..inputs import bell
-from ..bound_models import dot_bounds
+from ..bound_models import dot_bounds, envelope_bounds, exact_bound
+from ..envelope import Env, broadcast, concat
 from ..registry import register
 
 _WHY = "BLAS GEMM: each element a sum of n products (bias included), any summation order"
@@ -88,8 +91,13 @@ def _compute_relu_max_pool(ins, **_):
     return {"out/out": out, "out/argmax": pc.arg, "grad/x": dx}
 
 
+def _bounds_relu_max_pool(ins, outs, **_):
+    return {"out/out": exact_bound(outs["out/out"], "the max of ReLU'd stored values (a selection)"),
+            "grad/x": exact_bound(outs["grad/x"], "dout routed to the arg-max (where positive), 0 elsewhere")}
+
+
 @register("dense", "relu_max_pool_f64", op="relu+max_pool", seed=17, params={"m": 5, "s": 6, "c": 4},
-          compute=_compute_relu_max_pool)
+          compute=_compute_relu_max_pool, bounds=_bounds_relu_max_pool)
 def _relu_max_pool(rng, m, s, c):
     # relu then max over the sample axis (the set-abstraction pattern); distinct values, no ties
     x = (rng.permutation(m * s * c).reshape(m, s, c) - m * s * c / 2.0) * 0.1
@@ -109,7 +117,27 @@ def _compute_pad_pool(ins, p, op_seed, **_):
     return {"out/out": out, "out/keep_scale": dc.scale_mask, "grad/x": dx}
 
 
+def _bounds_pad_pool(ins, outs, p, **_):
+    x, dout = ins["in/x"], ins["in/dout"]
+    b, c, h, w = x.shape
+    xp = Env(np.pad(x, ((0, 0), (0, 0), (1, 1), (1, 1))))  # zero padding: a copy
+    m = xp.transpose(0, 2, 3, 1).sum(3) / float(c)  # (b, h + 2, w + 2)
+    col = xp.transpose(0, 1, 3, 2).sum(3) / float(h + 2)  # (b, c, w + 2)
+    cat = concat([m, col], axis=1)
+    keep = outs["out/keep_scale"] != 0
+    scale = (1.0 / Env.rounded(1.0 - p, np.float64) if p != 1.0 else Env(0.0))  # 1 / (1 - p), rounded
+    scale_mask = broadcast(scale, keep.shape).where(keep)
+    out = cat * scale_mask
+    dcat = Env(dout) * scale_mask
+    dm, dcol = dcat[:, :h + 2], dcat[:, h + 2:]
+    dxp = (broadcast((dm / float(c)).reshape(b, 1, h + 2, w + 2), xp.shape)
+           + broadcast((dcol / float(h + 2)).reshape(b, c, 1, w + 2), xp.shape))
+    why = "zero pad (copy), means over c / h + 2 values (sum model) / n, inverted dropout 1 / (1 - p)"
+    return envelope_bounds({"out/out": out, "out/keep_scale": scale_mask, "grad/x": dxp[:, :, 1:-1, 1:-1]}, why)
+
+
 @register("dense", "pad_mean_pool_concat_dropout_f64", op="zero_pad2d+mean_pool+concat+dropout", seed=18,
-          params={"b": 2, "c": 3, "h": 3, "w": 4, "p": 0.25, "op_seed": 19}, compute=_compute_pad_pool)
+          params={"b": 2, "c": 3, "h": 3, "w": 4, "p": 0.25, "op_seed": 19}, compute=_compute_pad_pool,
+          bounds=_bounds_pad_pool)
 def _pad_pool_concat_dropout(rng, b, c, h, w, p, op_seed):
     return {"in/x": bell(rng, (b, c, h, w)), "in/dout": bell(rng, (b, h + 2 + c, w + 2))}
