@@ -9,7 +9,8 @@ synthetic street-like cloud):
 2. ops.fps.furthest_point_sample_segmented: the per-RoI form with the paper's rule for small sets.
 3. ops.ball_query: 16 neighbours within 0.8 m of each centre (count 0 = empty ball).
 4. ops.set_abstraction: grouping + relative xyz + a 2-layer shared MLP + max-pool, its output shape,
-   and a float64 gradient check of the hand-written backward against central differences.
+   and a float64 gradient check of the hand-written backward against central differences, on
+   distinct points kept provably away from the kinks (ReLU at 0, max-pool ties, ball boundaries).
 
 Run: python examples/02_fps_and_set_abstraction.py [--out DIR]
 """
@@ -26,6 +27,7 @@ from cmfiou_ref.ops.ball_query import ball_query
 from cmfiou_ref.ops.fps import furthest_point_sample, furthest_point_sample_segmented
 from cmfiou_ref.ops.set_abstraction import set_abstraction, set_abstraction_backward
 from cmfiou_ref.testing import gradcheck
+from cmfiou_ref.testing.kinks import dedupe_points, set_abstraction_kinks, smallest_margins
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_BIN = os.path.join(REPO, os.pardir, "shared", "data", "kitti_samples", "training", "velodyne", "000000.bin")
@@ -104,10 +106,26 @@ def main():
     print(f"4. set abstraction [rel_xyz (3), reflectance (1)] -> MLP 4-32-64 -> max over 16: out {out.shape}; "
           f"grads dxyz {g.dxyz.shape}, dfeatures {g.dfeatures.shape}, dweights {[w.shape for w in g.dweights]}")
 
-    # gradient check on a small piece of the cloud (central differences are 2 forwards per input entry)
+    # gradient check on a small piece of the cloud (central differences are 2 forwards per input entry).
+    # It must not sit on a kink, where central differences and the hand-written backward legitimately
+    # disagree: a scan's duplicated points are exact max-pool ties (removed), and a ReLU pre-activation,
+    # max-pool gap or ball-boundary distance within the step's reach of 0 (the synthetic cloud's ground
+    # plane put a ReLU input 2.8e-6 from 0, with the w1 step moving it by 2e-6) is moved away by a seeded
+    # sub-millimetre jitter of the points, redrawn until every margin is >= 2e-5 (10x the step's reach).
+    # gradcheck(kinks=...) then asserts that no perturbation it makes moves an indicator by half its margin.
     sub = np.flatnonzero(np.abs(xyz[:, 1]) < 2.0)[:300]
-    small_xyz, small_f = xyz[sub], refl[sub]
-    small_c = np.ascontiguousarray(small_xyz[furthest_point_sample(small_xyz, 16)])
+    small_xyz, small_f = dedupe_points(xyz[sub], refl[sub])
+    jit = np.random.default_rng(2)
+    base_xyz = small_xyz
+    for attempt in range(16):
+        small_c = np.ascontiguousarray(small_xyz[furthest_point_sample(small_xyz, 16)])
+        _, c = set_abstraction(small_xyz, small_f, small_c, 0.8, 16, mlp)
+        margins = smallest_margins(set_abstraction_kinks(c, mlp, small_xyz, small_c, 0.8))
+        if min(margins.values()) >= 2e-5:
+            break
+        small_xyz = base_xyz + jit.uniform(-5e-4, 5e-4, base_xyz.shape)
+    else:
+        raise SystemExit(f"no kink-free jitter of the gradient-check cloud found: margins {margins}")
 
     def fwd(i):
         return {"out": set_abstraction(i["xyz"], i["f"], i["c"], 0.8, 16, [(i["w0"], i["b0"]), (i["w1"], i["b1"])])[0]}
@@ -118,11 +136,18 @@ def main():
         return {"xyz": gr.dxyz, "f": gr.dfeatures, "c": gr.dnew_xyz, "w0": gr.dweights[0], "b0": gr.dbiases[0],
                 "w1": gr.dweights[1], "b1": gr.dbiases[1]}
 
+    def kink_indicators(i):
+        layers = [(i["w0"], i["b0"]), (i["w1"], i["b1"])]
+        _, c = set_abstraction(i["xyz"], i["f"], i["c"], 0.8, 16, layers)
+        return set_abstraction_kinks(c, layers, i["xyz"], i["c"], 0.8)
+
     inputs = {"xyz": small_xyz, "f": small_f, "c": small_c, "w0": mlp[0][0], "b0": mlp[0][1], "w1": mlp[1][0],
               "b1": mlp[1][1]}
-    worst = gradcheck(fwd, bwd, inputs, list(inputs), mode="projection", n_projections=3)
-    print(f"   gradient check (projection v^T J u, float64, eps 1e-6, {sub.size} points, 16 centres): "
-          f"max |analytic - numeric| = {worst:.2e} (tolerance 1e-7 + 1e-6 |numeric|)")
+    worst = gradcheck(fwd, bwd, inputs, list(inputs), mode="projection", n_projections=3, kinks=kink_indicators)
+    print(f"   gradient check (projection v^T J u, float64, eps 1e-6, {small_xyz.shape[0]} distinct points, "
+          f"16 centres, {attempt} jitter redraws): smallest margins "
+          + ", ".join(f"{k} {v:.1e}" for k, v in margins.items())
+          + f"; max |analytic - numeric| = {worst:.2e} (tolerance 1e-7 + 1e-6 |numeric|)")
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ import pytest
 from cmfiou_ref.ops.interp import (bilinear_sample, bilinear_sample_backward, gather_2d, gather_2d_backward,
                                    scatter_mean_2d, scatter_mean_2d_backward)
 from cmfiou_ref.testing import gradcheck
+from cmfiou_ref.testing.kinks import grid_offsets
 
 
 def _bil_fwd(inp):
@@ -59,7 +60,8 @@ def test_bilinear_pixel_centres_and_border_rule():
 def test_bilinear_gradcheck(mode):
     rng = np.random.default_rng(0)
     inp = {"feature_map": rng.standard_normal((2, 3, 4)), "xy": _off_kink_xy(rng, 9, 3, 4)}
-    gradcheck(_bil_fwd, _bil_bwd, inp, ["feature_map", "xy"], mode=mode)
+    # cell boundaries (integer x or y, the map's borders included) are kinks of the cell choice
+    gradcheck(_bil_fwd, _bil_bwd, inp, ["feature_map", "xy"], mode=mode, kinks=lambda d: {"cell": grid_offsets(d["xy"])})
 
 
 def test_bilinear_backward_linear_and_fresh_buffers():

@@ -7,6 +7,7 @@ from cmfiou_ref.ops.iou3d import boxes_iou3d_aligned
 from cmfiou_ref.ops.iou_loss import (KINDS, bb_loss, bb_loss_backward, bb_loss_reduced, bb_loss_reduced_backward,
                                      iou3d_loss, iou3d_loss_backward)
 from cmfiou_ref.testing import gradcheck
+from cmfiou_ref.testing.kinks import bb_loss_kinks, box_pair_kinks
 
 
 def _pairs(rng, n, noise=0.3):
@@ -47,15 +48,17 @@ def test_worked_example():
 
 @pytest.mark.parametrize("kind", sorted(KINDS))
 def test_gradcheck(kind):
+    # every perturbation keeps each pair's intersection topology, height order and enclosing corners
+    # (kinks=: margins beyond the step's reach, else KinkError)
     rng = np.random.default_rng(1)
     p, g = _pairs(rng, 5)
     fwd, bwd = _fwd_bwd(g, kind)
-    gradcheck(fwd, bwd, {"p": p}, ["p"], mode="full")
+    gradcheck(fwd, bwd, {"p": p}, ["p"], mode="full", kinks=lambda d: box_pair_kinks(d["p"], g))
     p, g = _pairs(rng, 60, noise=0.6)
     p[:10, 3:6] = g[:10, 3:6] * 0.3  # containment
     p[:10, :3] = g[:10, :3] + 0.05
     fwd, bwd = _fwd_bwd(g, kind)
-    gradcheck(fwd, bwd, {"p": p}, ["p"], mode="projection", n_projections=6)
+    gradcheck(fwd, bwd, {"p": p}, ["p"], mode="projection", n_projections=6, kinks=lambda d: box_pair_kinks(d["p"], g))
     _, c = iou3d_loss(p, g, kind)
     d1, d2 = rng.normal(size=60), rng.normal(size=60)
     np.testing.assert_allclose(iou3d_loss_backward(d1 - 3 * d2, c),
@@ -119,7 +122,7 @@ def test_bb_loss():
     pp, gg = _pairs(rng, 6, noise=0.3)
     fwd = lambda d: {"out": bb_loss(d["p"], gg)[0]}
     bwd = lambda d, o: {"p": bb_loss_backward(o["out"], bb_loss(d["p"], gg)[1])}
-    gradcheck(fwd, bwd, {"p": pp}, ["p"], mode="full")
+    gradcheck(fwd, bwd, {"p": pp}, ["p"], mode="full", kinks=lambda d: bb_loss_kinks(d["p"], gg))
     mask = np.array([1, 0, 1, 1, 0, 0])
     tot, c = bb_loss_reduced(pp, gg, mask)
     np.testing.assert_allclose(tot, bb_loss(pp, gg)[0][mask > 0].sum() / 4, rtol=1e-14)

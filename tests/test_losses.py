@@ -5,6 +5,7 @@ import pytest
 
 from cmfiou_ref.ops import losses as L
 from cmfiou_ref.testing import gradcheck
+from cmfiou_ref.testing.kinks import corner_loss_kinks, smooth_l1_kinks
 
 
 def _boxes(rng, n):
@@ -46,10 +47,20 @@ def test_worked_examples():
     np.testing.assert_allclose(L.corner_loss(q, g)[0], [2.0], rtol=1e-14)
 
 
-def _check(fwd_fn, bwd_fn, inp, wrt, mode, **kw):
+def _check(fwd_fn, bwd_fn, inp, wrt, mode, kinks=None, **kw):
     fwd = lambda d: {"out": fwd_fn(**d, **kw)[0]}
     bwd = lambda d, g: {wrt: bwd_fn(g["out"], fwd_fn(**d, **kw)[1])}
-    gradcheck(fwd, bwd, inp, [wrt], mode=mode)
+    gradcheck(fwd, bwd, inp, [wrt], mode=mode, kinks=kinks)
+
+
+def _smooth_l1_diff(d, code_weights, sin_difference):
+    """The difference weighted_smooth_l1 applies Smooth-L1 to (its kinks: 0 and +-beta)."""
+    p, t = d["pred"], d["target"]
+    diff = p - t
+    if sin_difference:
+        diff = diff.copy()
+        diff[:, 6] = np.sin(p[:, 6]) * np.cos(t[:, 6]) - np.cos(p[:, 6]) * np.sin(t[:, 6])
+    return diff * code_weights
 
 
 @pytest.mark.parametrize("mode", ["full", "projection"])
@@ -59,9 +70,11 @@ def test_gradchecks_elementwise(mode):
     pred = rng.normal(0, 1, (n, 7))
     tgt = pred + rng.choice([-1, 1], (n, 7)) * rng.uniform(0.2, 1.0, (n, 7))  # |d| away from beta
     for sd in (False, True):
+        cw = rng.uniform(0.5, 2, 7)
         _check(L.weighted_smooth_l1, L.weighted_smooth_l1_backward,
                {"pred": pred, "target": tgt, "weights": rng.uniform(0.5, 1, n)}, "pred", mode,
-               beta=0.1, code_weights=rng.uniform(0.5, 2, 7), sin_difference=sd)
+               kinks=lambda d, cw=cw, sd=sd: smooth_l1_kinks(_smooth_l1_diff(d, cw, sd), 0.1),
+               beta=0.1, code_weights=cw, sin_difference=sd)
     x = rng.normal(0, 2, (n, 3))
     _check(L.sigmoid_focal_loss, L.sigmoid_focal_loss_backward,
            {"logits": x, "targets": rng.uniform(0, 1, (n, 3)), "weights": rng.uniform(0, 1, n)}, "logits", mode)
@@ -71,7 +84,8 @@ def test_gradchecks_elementwise(mode):
            {"logits": x, "labels": rng.integers(0, 3, n), "weights": rng.uniform(0, 1, n)}, "logits", mode)
     g = _boxes(rng, n)
     p = g + rng.normal(0, 0.4, (n, 7)) * np.array([1, 1, 1, 0.2, 0.2, 0.2, 1])
-    _check(L.corner_loss, L.corner_loss_backward, {"pred_boxes": p, "gt_boxes": g}, "pred_boxes", mode)
+    _check(L.corner_loss, L.corner_loss_backward, {"pred_boxes": p, "gt_boxes": g}, "pred_boxes", mode,
+           kinks=lambda d: corner_loss_kinks(d["pred_boxes"], d["gt_boxes"]))
 
 
 def test_corner_loss_near_flip_and_ties():
@@ -122,7 +136,9 @@ def test_upstream_normalisations():
     np.testing.assert_allclose(loss, 2.0 * (el[0, [0, 3]].sum() / 2) / B, rtol=1e-13)  # sample 1 has no positives
     fwd = lambda inp: {"out": np.array(L.rpn_box_loss(inp["x"], bt, labels)[0])}
     gradcheck(fwd, lambda inp, g: {"x": L.rpn_box_loss_backward(float(g["out"]), L.rpn_box_loss(inp["x"], bt, labels)[1])},
-              {"x": bp}, ["x"], mode="full")
+              {"x": bp}, ["x"], mode="full",
+              kinks=lambda inp: smooth_l1_kinks(_smooth_l1_diff({"pred": inp["x"].reshape(-1, 7),
+                                                                 "target": bt.reshape(-1, 7)}, 1.0, True), 1 / 9))
     dl = rng.normal(0, 1, (B, A, 2))
     dt = rng.integers(0, 2, (B, A))
     loss, cache = L.rpn_dir_loss(dl, dt, labels)
@@ -194,10 +210,14 @@ def test_rcnn_reductions_gradcheck():
         (lambda x: L.rcnn_reg_loss(x, rt, mask, weight=0.7), L.rcnn_reg_loss_backward, r),
         (lambda x: L.rcnn_corner_loss(x, gb, mask, weight=1.3), L.rcnn_corner_loss_backward, pb),
     )
+    # the reg loss is Smooth-L1 (beta 1/9) of x - rt; the corner loss has flip / Huber kinks
+    kinks = {id(logit): None,
+             id(r): lambda d: smooth_l1_kinks(_smooth_l1_diff({"pred": d["x"], "target": rt}, 1.0, False), 1 / 9),
+             id(pb): lambda d: corner_loss_kinks(d["x"], gb)}
     for f, b, x0 in cases:
         fwd = lambda inp, f=f: {"out": np.array(f(inp["x"])[0])}
         bwd = lambda inp, g, f=f, b=b: {"x": b(float(g["out"]), f(inp["x"])[1])}
-        gradcheck(fwd, bwd, {"x": x0}, ["x"], mode="full")
+        gradcheck(fwd, bwd, {"x": x0}, ["x"], mode="full", kinks=kinks[id(x0)])
         # backward linear in the scalar upstream gradient
         _, c = f(x0)
         np.testing.assert_allclose(b(-2.5, c), -2.5 * b(1.0, c), rtol=1e-14, atol=1e-15)

@@ -3,6 +3,7 @@ import pytest
 
 from cmfiou_ref.nn import sparse as sp
 from cmfiou_ref.testing import gradcheck
+from cmfiou_ref.testing.kinks import relu_margins
 
 
 def _tensor(rng, shape=(5, 6, 5), n=20, c=3, batch_size=2):
@@ -189,4 +190,10 @@ def test_gradcheck_of_a_backbone_block():
         df, dw1, _ = sp.conv_backward(da, c1)
         return {"f": df, "w1": dw1, "w2": dw2, "w3": dw3, "g": dg, "b": db}
 
-    gradcheck(fwd, bwd, inp, list(inp), mode="projection", n_projections=3)
+    def kinks(p):  # the ReLU's input: the BN output's features
+        x = sp.SparseTensor(p["f"], x0.indices, x0.spatial_shape, 2)
+        a, _ = sp.subm_conv(x, p["w1"], indice_key="s")
+        n, _ = sp.batch_norm(a, p["g"], p["b"], np.zeros(3), np.ones(3), training=True)
+        return {"relu": relu_margins(n.features)}
+
+    gradcheck(fwd, bwd, inp, list(inp), mode="projection", n_projections=3, kinks=kinks)

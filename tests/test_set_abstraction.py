@@ -5,6 +5,7 @@ from cmfiou_ref.ops.ball_query import ball_query
 from cmfiou_ref.ops.set_abstraction import (set_abstraction, set_abstraction_backward, set_abstraction_sampled,
                                             set_abstraction_sampled_backward)
 from cmfiou_ref.testing import gradcheck
+from cmfiou_ref.testing.kinks import fps_gaps, set_abstraction_kinks, smallest_margins
 
 RADIUS = 0.8
 
@@ -29,28 +30,14 @@ def _make(seed, n, c, m, s, widths, bias=(True, True), empty_centre=True):
     return inp
 
 
-def _margins(inp, n_layers, nsample):
-    """Distances of the inputs from the kinks: ball boundary (|d^2 - r^2|), ReLU at 0, max ties."""
-    diff = inp["new_xyz"][:, None, :] - inp["xyz"][None, :, :]
-    ball = np.abs((diff ** 2).sum(-1) - RADIUS ** 2).min()
-    out, cache = set_abstraction(inp["xyz"], inp["features"], inp["new_xyz"], RADIUS, nsample,
-                                 _mlp_from(inp, n_layers))
-    relu = np.inf
-    for l, (lc, _) in enumerate(cache.layers):
-        pre = lc.x @ lc.weight.T + (inp[f"b{l}"] if f"b{l}" in inp else 0.0)  # the ReLU inputs
-        live = np.any(lc.x != 0, axis=1)  # an all-zero input row gives a stable 0 (no bias): no kink
-        relu = min(relu, np.abs(pre[live]).min())
-    pre = cache.layers[-1][1].out  # (M, S, Co) after the last ReLU
-    gaps = []
-    full = ~cache.empty
-    for m in np.flatnonzero(full):
-        k = cache.count[m]
-        vals = np.sort(pre[m, :k], axis=0)  # distinct hits only (padding repeats the first hit)
-        top = vals[-1]
-        second = vals[-2] if k > 1 else top - 1.0
-        alive = top > 0
-        gaps.append(np.where(alive, top - second, np.inf).min())
-    return ball, relu, min(gaps)
+def _kinks(n_layers, nsample):
+    """Indicators of every kink the check could cross: ball boundary, ReLU at 0, max ties over distinct
+    neighbours (cmfiou_ref.testing.kinks; gradcheck(kinks=...) asserts the step never reaches one)."""
+    def fn(inp):
+        mlp = _mlp_from(inp, n_layers)
+        _, cache = set_abstraction(inp["xyz"], inp["features"], inp["new_xyz"], RADIUS, nsample, mlp)
+        return set_abstraction_kinks(cache, mlp, inp["xyz"], inp["new_xyz"], RADIUS)
+    return fn
 
 
 def _forward(n_layers, nsample):
@@ -108,12 +95,12 @@ def test_max_tie_goes_to_lowest_slot():
 @pytest.mark.parametrize("mode,seed,n,m,nsample", [("full", 0, 12, 4, 3), ("projection", 1, 60, 10, 6)])
 def test_gradcheck(mode, seed, n, m, nsample):
     inp = _make(seed, n, 2, m, nsample, widths=(6, 4), bias=(True, False))
-    ball, relu, gap = _margins(inp, 2, nsample)
-    assert ball > 1e-4 and relu > 1e-4 and gap > 1e-4, (ball, relu, gap)  # margin >> eps = 1e-6
+    margins = smallest_margins(_kinks(2, nsample)(inp))
+    assert min(margins.values()) > 1e-4, margins  # margin >> eps = 1e-6
     _, cache = set_abstraction(inp["xyz"], inp["features"], inp["new_xyz"], RADIUS, nsample, _mlp_from(inp, 2))
     assert cache.empty[-1] and not cache.empty[:-1].all() and (cache.count == nsample).any()
     gradcheck(_forward(2, nsample), _backward(2, nsample), inp, ["xyz", "features", "new_xyz", "w0", "b0", "w1"],
-              mode=mode)
+              mode=mode, kinks=_kinks(2, nsample))
 
 
 def test_empty_ball_gives_mlp_of_zero_and_no_point_gradient():
@@ -182,10 +169,13 @@ def test_sampled_wrapper_gradcheck():
 
     new_xyz, _, cache = set_abstraction_sampled(inp["xyz"], inp["features"], 5, RADIUS, 4, _mlp_from(inp, 1))
     np.testing.assert_array_equal(new_xyz, inp["xyz"][cache.sample_idx])
-    check = dict(inp, new_xyz=new_xyz)
-    ball, _, gap = _margins(check, 1, 4)
-    assert ball > 1e-4 and gap > 1e-4
-    gradcheck(fwd, bwd, inp, ["xyz", "features", "w0", "b0"], mode="full")
+
+    def kinks(i):  # the centres are FPS picks of xyz: the same kinks around the picked centres
+        mlp = _mlp_from(i, 1)
+        new, _, c = set_abstraction_sampled(i["xyz"], i["features"], 5, RADIUS, 4, mlp)
+        return dict(set_abstraction_kinks(c.sa, mlp, i["xyz"], new, RADIUS), fps=fps_gaps(i["xyz"], c.sample_idx))
+
+    gradcheck(fwd, bwd, inp, ["xyz", "features", "w0", "b0"], mode="full", kinks=kinks)
 
 
 def test_bad_input():

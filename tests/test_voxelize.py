@@ -9,6 +9,7 @@ from cmfiou_ref.ops.projection import fov_mask, lidar_to_img
 from cmfiou_ref.ops.voxelize import (_voxelize_naive, dynamic_voxelize, grid_size_xyz, mean_vfe,
                                      mean_vfe_backward, voxelize)
 from cmfiou_ref.testing import gradcheck
+from cmfiou_ref.testing.kinks import max_gaps
 from tests._kitti_paths import kitti_samples_dir
 
 KITTI_RANGE = [0, -40, -3, 70.4, 40, 1]
@@ -303,7 +304,13 @@ def test_mean_vfe_gradcheck(last_max, mode):
     def bwd(inp, d):
         return {"voxels": mean_vfe_backward(d["out"], mean_vfe(inp["voxels"], num, last_channel_max=last_max)[1])}
 
-    gradcheck(fwd, bwd, {"voxels": voxels}, ["voxels"], mode=mode)
+    def kinks(inp):  # the last channel's max over each voxel's points (last_max): top-1 vs top-2 gaps
+        if not last_max:
+            return {}
+        valid = np.arange(inp["voxels"].shape[1])[None, :] < num[:, None]
+        return {"max": max_gaps(np.where(valid, inp["voxels"][:, :, -1], -np.inf), 1)}
+
+    gradcheck(fwd, bwd, {"voxels": voxels}, ["voxels"], mode=mode, kinks=kinks)
 
 
 def test_mean_vfe_backward_linear_fresh_dtype_and_empty():

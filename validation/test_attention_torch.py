@@ -1,6 +1,12 @@
 """ops.attention against upstream's CrossAttention rebuilt from torch modules in float64:
 PositionalEmbedding(8) (torch.ger, sin/cos), Q/K/V nn.Linear(264 -> 256, bias=False),
-nn.MultiheadAttention(256, 4) seq-first, and the concatenation with the current feature."""
+nn.MultiheadAttention(256, 4) seq-first, and the concatenation with the current feature.
+
+Tolerance model: a float64 chain of Linear layers (sums of 264 terms), the softmax (exp, a sum, a
+division), sin / cos positional terms and the out-projection; the softmax's and transcendentals'
+rounding is not modelled term by term here, so a stated tolerance rtol 1e-10 (~ 4.5e5 u) + atol 1e-12
+applies, as before; the report shows its measured headroom.
+"""
 
 import numpy as np
 import pytest
@@ -9,6 +15,8 @@ from cmfiou_ref.ops.attention import cross_attention, cross_attention_backward, 
 from validation._refs import require
 
 RTOL, ATOL = 1e-10, 1e-12
+REFERENCE = "torch"
+MODEL = "float64 chain with softmax exp and sin/cos, not modelled term by term"
 
 
 def _upstream(torch, E, heads):
@@ -42,7 +50,7 @@ def _upstream(torch, E, heads):
 
 
 @pytest.mark.parametrize("L", [1, 2, 3])
-def test_cross_attention_matches_torch(L):
+def test_cross_attention_matches_torch(L, xcheck):
     torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
     torch.manual_seed(0)  # only for the reference module's own init; our side takes its tensors
     rng = np.random.default_rng(L)
@@ -52,7 +60,8 @@ def test_cross_attention_matches_torch(L):
         m.att.in_proj_bias.normal_()
         m.att.out_proj.bias.normal_()
     # upstream's buffer is made in float32 (then cast): the float32 rounding of our frequencies
-    np.testing.assert_array_equal(default_inv_freq(dtype=np.float32).astype(np.float64), m.pos_en.inv_freq.numpy())
+    xcheck.exact("inv_freq", default_inv_freq(dtype=np.float32).astype(np.float64), m.pos_en.inv_freq.numpy(),
+                 "exact: the float32 rounding of the same frequencies")
     x = rng.standard_normal((L, R, E))
     xt = torch.tensor(x, requires_grad=True)
     cur = xt[L - 1:L]  # the current stage, the same tensor as the last key (upstream)
@@ -62,10 +71,10 @@ def test_cross_attention_matches_torch(L):
     params = dict(m.named_parameters())
     ws = [params[n].detach().numpy() for n in names]
     out, cache = cross_attention(x, None, *ws, m.pos_en.inv_freq.numpy(), num_heads=4)
-    np.testing.assert_allclose(out, ot.detach().numpy(), rtol=RTOL, atol=ATOL)
+    xcheck.tolerance("out", out, ot.detach().numpy(), RTOL, ATOL, MODEL)
     dout = rng.standard_normal(out.shape)
     (ot * torch.tensor(dout)).sum().backward()
     g = cross_attention_backward(dout, cache)
-    np.testing.assert_allclose(g.inputs, xt.grad.numpy(), rtol=RTOL, atol=ATOL, err_msg="inputs")
+    xcheck.tolerance("dinputs", g.inputs, xt.grad.numpy(), RTOL, ATOL, MODEL)
     for ours, n in zip(g[2:], names):
-        np.testing.assert_allclose(ours, params[n].grad.numpy(), rtol=RTOL, atol=ATOL, err_msg=n)
+        xcheck.tolerance(f"d{n}", ours, params[n].grad.numpy(), RTOL, ATOL, MODEL)

@@ -3,6 +3,7 @@
 scipy returns every point with distance <= r (inclusive), in no guaranteed order; PointNet++ keeps
 d^2 < r^2 (strict) and the first `nsample` in index order. Away from the sphere (no distance within
 1e-9 of r) the two rules agree: the neighbour sets are equal; the boundary rule is tested apart.
+Model: exact (integer neighbour indices and counts), which needs the margin from the sphere asserted.
 """
 
 import numpy as np
@@ -11,9 +12,11 @@ import pytest
 from cmfiou_ref.ops.ball_query import ball_query
 from validation._refs import require
 
+REFERENCE = "scipy"
+
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_neighbour_sets_match_ckdtree(dtype):
+def test_neighbour_sets_match_ckdtree(dtype, xcheck):
     spatial = require("scipy.spatial", "pip install scipy")
     rng = np.random.default_rng(0)
     xyz = rng.uniform(-3, 3, size=(2000, 3)).astype(dtype)
@@ -26,10 +29,10 @@ def test_neighbour_sets_match_ckdtree(dtype):
     lists = tree.query_ball_point(c64, r)
     nsample = max(len(h) for h in lists) + 1  # room for every hit: compare whole sets
     idx, count = ball_query(xyz, centres, r, nsample)
-    for m, hits in enumerate(lists):
-        hits = np.sort(np.asarray(hits, dtype=np.int64))
-        assert count[m] == hits.size
-        np.testing.assert_array_equal(idx[m, :count[m]], hits)
+    xcheck.exact("counts", count, np.array([len(h) for h in lists]), "exact: integer counts")
+    got = np.concatenate([idx[m, :count[m]] for m in range(len(lists))])
+    xcheck.exact("neighbour sets", got, np.concatenate([np.sort(np.asarray(h, np.int64)) for h in lists]),
+                 "exact: integer indices (away from the sphere)")
     # a small nsample keeps the lowest indices of scipy's set
     idx4, count4 = ball_query(xyz, centres, r, 4)
     for m, hits in enumerate(lists):

@@ -1,4 +1,6 @@
-"""`cmfiou-ref convert-checkpoint` on tiny upstream-style checkpoints written by torch.save."""
+"""`cmfiou-ref convert-checkpoint` on tiny upstream-style checkpoints written by torch.save.
+
+Model: exact (the conversion copies and permutes tensors; no arithmetic)."""
 
 import os
 
@@ -9,6 +11,8 @@ from cmfiou_ref.cli import main
 from cmfiou_ref.nn.params import Params
 from cmfiou_ref.train.checkpoint import load_checkpoint, restore_checkpoint, save_checkpoint
 from validation._refs import require
+
+REFERENCE = "torch"
 
 
 def _fake_state(torch, native: bool):
@@ -37,7 +41,7 @@ def _fake_state(torch, native: bool):
 
 
 @pytest.mark.parametrize("native", [False, True])
-def test_convert_upstream_checkpoint(tmp_path, native, capsys):
+def test_convert_upstream_checkpoint(tmp_path, native, capsys, xcheck):
     torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
     sd, expected = _fake_state(torch, native)
     src = tmp_path / "checkpoint_epoch_20.pth"
@@ -51,7 +55,7 @@ def test_convert_upstream_checkpoint(tmp_path, native, capsys):
     assert ck.header["source"]["upstream_version"] == "pcdet+0.6.0"
     for k, t in sd.items():
         want = expected.get(k, t.numpy())
-        np.testing.assert_array_equal(ck.params[k], want, err_msg=k)
+        xcheck.exact(k, ck.params[k], want, "exact: a copy / permutation")
         assert ck.params[k].dtype == want.dtype
     permuted = set(ck.header["source"]["permuted"])
     if native:

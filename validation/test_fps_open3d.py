@@ -4,6 +4,7 @@
 the strict arg-max of the running min squared distance in double precision, and returns the chosen
 POINTS in ascending index order (not in pick order). So we compare the selected point sets; the pick
 order is checked through start_index (open3d from start k == ours on the cloud rotated to start at k).
+Model: exact (a selection of input points; the clouds are distinct points, so no distance ties).
 """
 
 import os
@@ -13,6 +14,8 @@ import pytest
 
 from cmfiou_ref.ops.fps import furthest_point_sample
 from validation._refs import require
+
+REFERENCE = "open3d"
 
 
 def _open3d_fps(o3d, xyz, npoint, start_index=0):
@@ -36,13 +39,13 @@ def _kitti_crop():
 
 
 @pytest.mark.parametrize("n,npoint", [(500, 64), (3000, 512)])
-def test_same_point_set_as_open3d(n, npoint):
+def test_same_point_set_as_open3d(n, npoint, xcheck):
     o3d = require("open3d", "pip install open3d-cpu==0.20.0 (needs libusb-1.0-0)")
     xyz = np.random.default_rng(n).uniform(-20, 20, size=(n, 3))
     ours = xyz[furthest_point_sample(xyz, npoint)]
     theirs = _open3d_fps(o3d, xyz, npoint)
     assert theirs.shape == (npoint, 3)
-    np.testing.assert_array_equal(_rows(ours), _rows(theirs))  # same set, bit for bit
+    xcheck.exact("point set", _rows(ours), _rows(theirs), "exact: a selection")  # same set, bit for bit
     # open3d keeps index order: its first row is our start point 0
     np.testing.assert_array_equal(theirs, xyz[np.sort(furthest_point_sample(xyz, npoint))])
 
@@ -59,10 +62,10 @@ def test_start_index_and_order_via_rotation():
         np.testing.assert_array_equal(_rows(ours[:m]), _rows(_open3d_fps(o3d, xyz, m, start_index=k)))
 
 
-def test_kitti_cloud_same_set():
+def test_kitti_cloud_same_set(xcheck):
     o3d = require("open3d", "pip install open3d-cpu==0.20.0 (needs libusb-1.0-0)")
     xyz = _kitti_crop()
     if xyz is None:
         pytest.skip("the shared KITTI sample (shared/data/kitti_samples) is not there")
     ours = xyz[furthest_point_sample(xyz, 256)]
-    np.testing.assert_array_equal(_rows(ours), _rows(_open3d_fps(o3d, xyz, 256)))
+    xcheck.exact("point set", _rows(ours), _rows(_open3d_fps(o3d, xyz, 256)), "exact: a selection")

@@ -1,4 +1,10 @@
-"""ops.iou3d against shapely polygon overlay (float64): 10 000 random pairs within 1e-9."""
+"""ops.iou3d against shapely polygon overlay (float64): 10 000 random pairs within 1e-9.
+
+Tolerance model: IoU in [0, 1] from an overlay whose vertices are edge intersections; the condition of
+an intersection grows without bound as two edges become parallel (the coincident-edge and touching
+pairs here), so no term-by-term bound is stated; GEOS's own overlay tolerance applies on the other side.
+A stated absolute 1e-9 (~ 4.5e6 u of a quantity <= 1), as before; symmetry and the diagonal are exact.
+"""
 
 import numpy as np
 
@@ -7,8 +13,11 @@ from cmfiou_ref.ops.iou3d import (boxes_iou3d, boxes_iou3d_aligned, boxes_iou_be
 from validation._box_pairs import random_box_pairs, shapely_iou
 from validation._refs import require
 
+REFERENCE = "shapely"
+MODEL = "polygon overlay, edge-intersection condition unbounded near parallel edges"
 
-def test_iou_matches_shapely_10000_pairs():
+
+def test_iou_matches_shapely_10000_pairs(xcheck):
     shapely = require("shapely", "pip install shapely (the validation extra)")
     rng = np.random.default_rng(2026)
     a, b = random_box_pairs(rng, 10000)
@@ -16,8 +25,7 @@ def test_iou_matches_shapely_10000_pairs():
     for mode3d, fn, fn_pair in ((False, boxes_iou_bev_aligned, boxes_iou_bev), (True, boxes_iou3d_aligned, boxes_iou3d)):
         ref = shapely_iou(shapely, ca, cb, a, b, mode3d)
         ours = fn(a, b)
-        err = np.abs(ours - ref)
-        assert err.max() <= 1e-9, f"3d={mode3d}: max |diff| {err.max():.3e} at pair {err.argmax()}"
+        xcheck.tolerance("iou3d" if mode3d else "iou_bev", ours, ref, 0.0, 1e-9, MODEL)
         assert ours.min() >= 0 and ours.max() <= 1
         np.testing.assert_array_equal(ours, fn(b, a))  # symmetric
         # the pairwise matrix's diagonal is the aligned result
@@ -25,7 +33,7 @@ def test_iou_matches_shapely_10000_pairs():
     assert np.all(boxes_iou3d_aligned(a, a) == 1.0)
 
 
-def test_overlap_kernel_matches_shapely_camera_frame():
+def test_overlap_kernel_matches_shapely_camera_frame(xcheck):
     # the evaluator's use: KITTI camera boxes (x, z, l, w, ry) map to [x, z, l, w, -ry]
     shapely = require("shapely", "pip install shapely (the validation extra)")
     rng = np.random.default_rng(7)
@@ -41,7 +49,6 @@ def test_overlap_kernel_matches_shapely_camera_frame():
     a5 = cam.copy()
     a5[:, 4] = -cam[:, 4]
     ours = rotated_overlap_bev(a5[:40], a5[40:80])
-    for i in range(40):
-        for j in range(40):
-            ref = shapely.Polygon(corners(*cam[i])).intersection(shapely.Polygon(corners(*cam[40 + j]))).area
-            assert abs(ours[i, j] - ref) <= 1e-9
+    ref = np.array([[shapely.Polygon(corners(*cam[i])).intersection(shapely.Polygon(corners(*cam[40 + j]))).area
+                     for j in range(40)] for i in range(40)])
+    xcheck.tolerance("overlap area (camera frame)", ours, ref, 0.0, 1e-9, MODEL)

@@ -1,4 +1,8 @@
-"""ops.iou_loss values against shapely (float64): IoU, GIoU (shapely convex hull), DIoU, CIoU."""
+"""ops.iou_loss values against shapely (float64): IoU, GIoU (shapely convex hull), DIoU, CIoU.
+
+Tolerance model: as validation/test_iou3d_shapely.py (overlay and hull vertices are edge
+intersections, unbounded condition near parallel edges; CIoU adds atan2): absolute 1e-9, as before.
+"""
 
 import math
 
@@ -9,14 +13,16 @@ from cmfiou_ref.ops.iou_loss import iou3d_loss
 from validation._box_pairs import random_box_pairs
 from validation._refs import require
 
+REFERENCE = "shapely"
 
-def test_iou_losses_match_shapely():
+
+def test_iou_losses_match_shapely(xcheck):
     shapely = require("shapely", "pip install shapely (the validation extra)")
     rng = np.random.default_rng(99)
     p, g = random_box_pairs(rng, 3000)
     losses = {k: iou3d_loss(p, g, k)[0] for k in ("iou", "giou", "diou", "ciou")}
     cp, cg = boxes_to_corners_3d(p), boxes_to_corners_3d(g)
-    worst = 0.0
+    refs = {k: np.zeros(len(p)) for k in losses}
     for i in range(len(p)):
         pa = shapely.geometry.polygon.orient(shapely.Polygon(cp[i, :4, :2]), 1.0)
         pb = shapely.geometry.polygon.orient(shapely.Polygon(cg[i, :4, :2]), 1.0)
@@ -36,7 +42,7 @@ def test_iou_losses_match_shapely():
         S = 1 - iou + v
         ciou_l = diou_l + (v * v / S if S > 0 else 0.0)
         for k, ref in (("iou", 1 - iou), ("giou", giou_l), ("diou", diou_l), ("ciou", ciou_l)):
-            err = abs(losses[k][i] - ref)
-            worst = max(worst, err)
-            assert err <= 1e-9, (k, i, losses[k][i], ref)
-    assert worst <= 1e-9
+            refs[k][i] = ref
+    for k in losses:
+        xcheck.tolerance(f"{k} loss", losses[k], refs[k], 0.0, 1e-9,
+                         "overlay / hull vertices from edge intersections (unbounded condition near parallel edges)")

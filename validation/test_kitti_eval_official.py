@@ -4,6 +4,9 @@ detections. The reference code is never committed: the test downloads the wheel 
 (`pip download --no-deps`), unpacks its two evaluation files into a temporary folder and runs them in a
 subprocess with numba's CUDA simulator (NUMBA_ENABLE_CUDASIM=1), since its rotated IoU is a CUDA kernel.
 Skipped, with the reason, when the wheel cannot be obtained.
+Tolerance model: AP points; both sides sample precision at fixed recall positions from the same
+score thresholds, but the official rotated IoU (a float32 CUDA kernel in the simulator) differs from
+ours in the last bits, which can move a match at an IoU exactly on a threshold: 0.01 AP points, as before.
 """
 
 import os
@@ -17,6 +20,7 @@ import pytest
 from cmfiou_ref.eval.fake import fake_eval_set
 from cmfiou_ref.eval.kitti_eval import LEVELS, LOOSE_OVERLAPS, STANDARD_OVERLAPS, evaluate
 
+REFERENCE = "mmdet3d"
 WHEEL = "mmdet3d-1.4.0-py3-none-any.whl"
 CACHE = os.environ.get("CMFIOU_REF_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "cmfiou_ref"))
 FILES = ("eval.py", "rotate_iou.py")
@@ -76,7 +80,7 @@ def _save(path, gts, dts):
 
 
 @pytest.mark.parametrize("seed,n_frames", [(0, 50), pytest.param(1, 200, marks=pytest.mark.slow)])
-def test_matches_official_python_eval(tmp_path, seed, n_frames):
+def test_matches_official_python_eval(tmp_path, seed, n_frames, xcheck):
     ref = _reference_dir(tmp_path)
     gts, dts = fake_eval_set(np.random.default_rng(seed), n_frames)
     _save(tmp_path / "in.npz", gts, dts)
@@ -96,4 +100,7 @@ def test_matches_official_python_eval(tmp_path, seed, n_frames):
                         a = ours.ap[(cls, metric, set_name, level, kind)]
                         worst = max(worst, abs(a - t[c, lv, s]))
                         assert abs(a - t[c, lv, s]) <= 0.01, (cls, metric, set_name, level, kind, a, t[c, lv, s])
+    xcheck.version = "1.4.0 (wheel, kitti_object_eval_python)"
+    xcheck.note("AP (all classes, metrics, levels, sets)", worst, 0.01,
+                "AP points; float32 CUDA-simulated rotated IoU on the official side")
     print(f"max |AP ours - official| = {worst:.2e} AP points")

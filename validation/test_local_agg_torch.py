@@ -1,12 +1,19 @@
 """ops.local_agg against a torch reference in float64: a DENSE padded raster of the owners' features,
 unfolded with F.unfold (dense k x k, and the 5x5 dilated taps as a 3 x 3 window at dilation 2), read
-at each point's cell; forward and the autograd backward."""
+at each point's cell; forward and the autograd backward.
+
+Bound models: the forward is a gather of owners' features (exact); the backward a scatter-add of dout
+to the owners, a sum of at most n = N x taps terms (dot: 2 gamma_n x the same scatter of |dout|).
+"""
 
 import numpy as np
 import pytest
 
 from cmfiou_ref.ops.local_agg import TAPS_5X5_DILATE, local_aggregate, local_aggregate_backward, taps_dense
+from cmfiou_ref.testing.bounds import dot_bound, pair_bound
 from validation._refs import require
+
+REFERENCE = "torch"
 
 WHY = "pip install torch==2.13.0 (the CPU wheel)"
 
@@ -36,7 +43,7 @@ def _torch_local_aggregate(torch, features, cells, k, dilation, taps):
 
 
 @pytest.mark.parametrize("name", ["dense3", "dense5", "dense7", "dilate5"])
-def test_local_aggregate_matches_unfold(name):
+def test_local_aggregate_matches_unfold(name, xcheck):
     torch = require("torch", WHY)
     k, d, taps = {"dense3": (3, 1, taps_dense(3)), "dense5": (5, 1, taps_dense(5)),
                   "dense7": (7, 1, taps_dense(7)), "dilate5": (3, 2, TAPS_5X5_DILATE)}[name]
@@ -49,5 +56,7 @@ def test_local_aggregate_matches_unfold(name):
     dout = rng.standard_normal(out.shape)
     ft, ot = _torch_local_aggregate(torch, features, cells, k, d, taps)
     (ot * torch.tensor(dout)).sum().backward()
-    np.testing.assert_array_equal(out, ot.detach().numpy())
-    np.testing.assert_allclose(local_aggregate_backward(dout, cache), ft.grad.numpy(), rtol=1e-12, atol=1e-12)
+    xcheck.exact("out", out, ot.detach().numpy(), "exact: a gather")
+    env = local_aggregate_backward(np.abs(dout), cache)
+    xcheck.within("dfeatures", local_aggregate_backward(dout, cache), ft.grad.numpy(),
+                  pair_bound(dot_bound(env, N * len(taps), np.float64)), "dot: 2 gamma_n sum|terms| (scatter-add)")

@@ -1,23 +1,36 @@
-"""ops.losses against torch autograd (float64): values and gradients of every loss."""
+"""ops.losses against torch autograd (float64): values and gradients of every loss.
+
+Tolerance model: element-wise losses of a few terms each, but through transcendentals (sin, cos, exp,
+log1p, sigmoid, atan, norms) whose implementations differ between numpy's SIMD dispatch and torch
+(a few ulp each) and amplified by the loss's condition (e.g. log near 0): a stated rtol 1e-12 / 1e-11
+(~ 4500 / 45000 u) + atol 1e-13, as before, instead of a per-function ulp chain.
+"""
 
 import math
 
 import numpy as np
 
 from cmfiou_ref.ops import losses as L
+from cmfiou_ref.testing.kinks import assert_margin, bb_loss_kinks, corner_loss_kinks
 from validation._refs import require
+
+REFERENCE = "torch"
+MODEL = "element-wise transcendental chains (a few ulp each, times the loss's condition)"
+# gradients of min / |.| / clamp pieces jump at a kink: both sides must take the same piece, so every
+# kink is further than this from the inputs (>> the 1e-15 the two forwards can differ by)
+KINK_MARGIN = 1e-9
 
 
 def _t(torch, x):
     return torch.tensor(x, dtype=torch.float64, requires_grad=True)
 
 
-def _cmp(ours, dours, ref, grad):
-    np.testing.assert_allclose(ours, ref.detach().numpy(), rtol=1e-12, atol=1e-13)
-    np.testing.assert_allclose(dours, grad.numpy(), rtol=1e-11, atol=1e-13)
+def _cmp(xcheck, name, ours, dours, ref, grad):
+    xcheck.tolerance(name, ours, ref.detach().numpy(), 1e-12, 1e-13, MODEL)
+    xcheck.tolerance(f"d{name}", dours, grad.numpy(), 1e-11, 1e-13, MODEL)
 
 
-def test_losses_match_torch():
+def test_losses_match_torch(xcheck):
     torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
     rng = np.random.default_rng(0)
     n = 64
@@ -33,7 +46,7 @@ def test_losses_match_torch():
     d = (p2 - t2) * torch.tensor(cw)
     ref = torch.where(d.abs() < beta, 0.5 * d ** 2 / beta, d.abs() - 0.5 * beta) * torch.tensor(w)[:, None]
     (ref * torch.tensor(dout)).sum().backward()
-    _cmp(out, L.weighted_smooth_l1_backward(dout, c), ref, pt.grad)
+    _cmp(xcheck, "weighted_smooth_l1", out, L.weighted_smooth_l1_backward(dout, c), ref, pt.grad)
 
     x = rng.normal(0, 3, (n, 3))
     tg = rng.uniform(0, 1, (n, 3))
@@ -47,20 +60,20 @@ def test_losses_match_torch():
     ref = aw * ptt ** 2 * bce * torch.tensor(w)[:, None]
     d3 = rng.normal(0, 1, (n, 3))
     (ref * torch.tensor(d3)).sum().backward()
-    _cmp(out, L.sigmoid_focal_loss_backward(d3, c), ref, xt.grad)
+    _cmp(xcheck, "sigmoid_focal_loss", out, L.sigmoid_focal_loss_backward(d3, c), ref, xt.grad)
 
     out, c = L.bce_with_logits(x[:, 0], tg[:, 0], w)
     xt = _t(torch, x[:, 0])
     ref = torch.nn.functional.binary_cross_entropy_with_logits(xt, torch.tensor(tg[:, 0]), weight=torch.tensor(w), reduction="none")
     ref.backward(torch.tensor(dout[:, 0]))
-    _cmp(out, L.bce_with_logits_backward(dout[:, 0], c), ref, xt.grad)
+    _cmp(xcheck, "bce_with_logits", out, L.bce_with_logits_backward(dout[:, 0], c), ref, xt.grad)
 
     lab = rng.integers(0, 3, n)
     out, c = L.softmax_cross_entropy(x, lab, w)
     xt = _t(torch, x)
     ref = torch.nn.functional.cross_entropy(xt, torch.tensor(lab), reduction="none") * torch.tensor(w)
     ref.backward(torch.tensor(dout[:, 1]))
-    _cmp(out, L.softmax_cross_entropy_backward(dout[:, 1], c), ref, xt.grad)
+    _cmp(xcheck, "softmax_cross_entropy", out, L.softmax_cross_entropy_backward(dout[:, 1], c), ref, xt.grad)
 
 
 def _torch_corners(torch, b):
@@ -74,7 +87,7 @@ def _torch_corners(torch, b):
     return torch.stack([x, y, z], -1)
 
 
-def test_corner_loss_matches_torch():
+def test_corner_loss_matches_torch(xcheck):
     torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
     rng = np.random.default_rng(1)
     n = 50
@@ -82,6 +95,7 @@ def test_corner_loss_matches_torch():
     p = g + rng.normal(0, 0.5, (n, 7)) * np.array([1, 1, 1, 0.3, 0.3, 0.3, 1])
     p[::3, 6] += math.pi  # some match the flipped gt
     dout = rng.normal(0, 1, n)
+    assert_margin("corner flip", corner_loss_kinks(p, g)["flip"], KINK_MARGIN, safety=1.0)
     out, c = L.corner_loss(p, g)
     pt = _t(torch, p)
     gt = torch.tensor(g)
@@ -91,11 +105,11 @@ def test_corner_loss_matches_torch():
     dist = torch.minimum((pc - _torch_corners(torch, gt)).norm(dim=2), (pc - _torch_corners(torch, gf)).norm(dim=2))
     ref = torch.nn.functional.huber_loss(dist, torch.zeros_like(dist), delta=1.0, reduction="none").mean(1)
     ref.backward(torch.tensor(dout))
-    _cmp(out, L.corner_loss_backward(dout, c), ref, pt.grad)
+    _cmp(xcheck, "corner_loss", out, L.corner_loss_backward(dout, c), ref, pt.grad)
 
 
 
-def test_bb_loss_matches_torch():
+def test_bb_loss_matches_torch(xcheck):
     # upstream pcdet/utils/bbloss.py written in torch (1-D overlaps over the hull extent, |sin|, |cos|)
     torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
     from cmfiou_ref.ops.iou_loss import bb_loss, bb_loss_backward, bb_loss_reduced, bb_loss_reduced_backward
@@ -118,12 +132,14 @@ def test_bb_loss_matches_torch():
         ang = 1.25 * (1 - torch.abs(torch.cos(pt[:, 6] - gt[:, 6])))
         return 1.5 * (1 - iou + ang + ((gt[:, :3] - pt[:, :3]) ** 2).sum(-1))
 
+    for k, m in bb_loss_kinks(p, g).items():
+        assert_margin(f"bb_loss {k}", m, KINK_MARGIN, safety=1.0)
     dout = rng.normal(0, 1, n)
     pt = _t(torch, p)
     ref = upstream(pt)
     ref.backward(torch.tensor(dout))
     out, c = bb_loss(p, g)
-    _cmp(out, bb_loss_backward(dout, c), ref, pt.grad)
+    _cmp(xcheck, "bb_loss", out, bb_loss_backward(dout, c), ref, pt.grad)
     # the reduction: sum over the fg pairs / (n_fg + 1)
     fg = rng.integers(0, 2, n)
     w = torch.tensor(fg / (fg.sum() + 1.0))
@@ -131,4 +147,4 @@ def test_bb_loss_matches_torch():
     ref = (upstream(pt) * w).sum()
     ref.backward()
     tot, c = bb_loss_reduced(p, g, fg)
-    _cmp(tot, bb_loss_reduced_backward(1.0, c), ref, pt.grad)
+    _cmp(xcheck, "bb_loss_reduced", tot, bb_loss_reduced_backward(1.0, c), ref, pt.grad)

@@ -1,4 +1,4 @@
-"""ops.nms against a greedy NMS written on shapely IoUs (float64)."""
+"""ops.nms against a greedy NMS written on shapely IoUs (float64). Model: exact (kept indices)."""
 
 import math
 
@@ -7,6 +7,8 @@ import numpy as np
 from cmfiou_ref.ops.iou3d import boxes_to_corners_bev
 from cmfiou_ref.ops.nms import nms_bev
 from validation._refs import require
+
+REFERENCE = "shapely"
 
 
 def _shapely_nms(shapely, boxes, scores, thresh):
@@ -26,7 +28,7 @@ def _shapely_nms(shapely, boxes, scores, thresh):
     return np.array(keep, np.int64)
 
 
-def test_nms_matches_shapely_greedy():
+def test_nms_matches_shapely_greedy(xcheck):
     shapely = require("shapely", "pip install shapely (the validation extra)")
     rng = np.random.default_rng(11)
     for trial in range(2):
@@ -37,4 +39,5 @@ def test_nms_matches_shapely_greedy():
         b[:, 6] = rng.uniform(-math.pi, math.pi, n)
         s = np.round(rng.uniform(0, 1, n), 2)  # many ties
         for t in (0.1, 0.3, 0.7):
-            np.testing.assert_array_equal(nms_bev(b, s, t), _shapely_nms(shapely, b, s, t))
+            xcheck.exact(f"kept trial {trial} thresh {t}", nms_bev(b, s, t), _shapely_nms(shapely, b, s, t),
+                         "exact: integer indices")

@@ -9,6 +9,11 @@ the final lr at step T - 1. They coincide at every step 0..T-1 when torch is con
 total_steps = T + 1 and pct_start = (a1 + 1) / (T + 1); configured naively (and pct_start * T an integer), the
 second phase of ours lags torch's by one step (ours(s) == torch(s - 1) for s >= a1) and the first is
 one step longer; with pct_start * T fractional torch's phase boundary is not even on a step.
+
+Tolerance model: the schedule is a cosine of the step (rtol 1e-12 ~ 4500 u: cos and a few products);
+the trajectories chain 50 Adam steps (sqrt, division by sqrt(v) + eps, a tanh network's gradients)
+whose rounding compounds through the iteration: a stated rtol / atol 1e-10 in float64, and in float32
+(re-synchronised every step, so one step's rounding) rtol 2e-6 (~ 34 u) + atol 2e-7, as before.
 """
 
 import math
@@ -19,6 +24,10 @@ import pytest
 from cmfiou_ref.nn.params import Params
 from cmfiou_ref.train.optim import AdamOneCycle, OneCycle
 from validation._refs import require
+
+REFERENCE = "torch"
+SCHED = "cosine schedule: cos and a few products"
+TRAJ = "50 chained Adam steps (sqrt, division), rounding compounds through the iteration"
 
 T, LR, DIV, PCT, MOMS, WD = 50, 0.01, 10.0, 0.4, (0.95, 0.85), 0.01
 
@@ -44,14 +53,14 @@ def _torch_schedule(torch, total_steps, pct_start, n):
 
 
 @pytest.mark.parametrize("total", [50, 37, 1000])
-def test_schedule_points_match_torch_onecyclelr(total):
+def test_schedule_points_match_torch_onecyclelr(total, xcheck):
     torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
     ours = OneCycle(total, LR, MOMS, DIV, PCT)
     a1 = ours.phase_boundary
     lr, mom = np.array([ours(s) for s in range(total)]).T
     t_lr, t_mom = _torch_schedule(torch, total + 1, (a1 + 1) / (total + 1), total)
-    np.testing.assert_allclose(lr, t_lr, rtol=1e-12, atol=0)
-    np.testing.assert_allclose(mom, t_mom, rtol=1e-12, atol=0)
+    xcheck.tolerance("lr", lr, t_lr, 1e-12, 0.0, SCHED)
+    xcheck.tolerance("beta1", mom, t_mom, 1e-12, 0.0, SCHED)
     assert lr[a1] == LR and lr[0] == pytest.approx(LR / DIV, rel=1e-14)
 
 
@@ -148,24 +157,26 @@ def _run_ours(init, x, y, bn_wd, true_wd, steps, scale):
 
 @pytest.mark.parametrize("bn_wd,true_wd,scale", [(True, True, 1.0), (False, True, 1.0), (True, True, 0.01),
                                                   (False, False, 1.0)])
-def test_trajectory_matches_torch_adam_onecycle_50_steps(bn_wd, true_wd, scale):
+def test_trajectory_matches_torch_adam_onecycle_50_steps(bn_wd, true_wd, scale, xcheck):
     torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
     init, x, y = _toy_problem(np.random.default_rng(5))
     t_traj, t_norms = _run_torch(torch, init, x, y, bn_wd, true_wd, T, scale)
     o_traj, o_norms = _run_ours(init, x, y, bn_wd, true_wd, T, scale)
     # scale 1: the gradient norm exceeds 10 at first, so clipping is exercised; scale 0.01: never clipped
     assert (max(o_norms) > 10.0) == (scale == 1.0)
-    np.testing.assert_allclose(o_norms, t_norms, rtol=1e-10)
+    xcheck.tolerance("grad norms", o_norms, t_norms, 1e-10, 0.0, TRAJ)
     worst = 0.0
     for o, t in zip(o_traj, t_traj):
         for k in o:
             worst = max(worst, float(np.max(np.abs(o[k] - t[k]))))
-            np.testing.assert_allclose(o[k], t[k], rtol=1e-10, atol=1e-10, err_msg=k)
+    for k in o_traj[0]:
+        xcheck.tolerance(f"trajectory {k}", np.stack([o[k] for o in o_traj]), np.stack([t[k] for t in t_traj]),
+                         1e-10, 1e-10, TRAJ)
     print(f"max |ours - torch| over {T} steps (bn_wd={bn_wd}, true_wd={true_wd}, scale={scale}): {worst:.3e}")
     assert math.isfinite(worst)
 
 
-def test_trajectory_float32_matches_torch():
+def test_trajectory_float32_matches_torch(xcheck):
     """float32 parameters through the same code: equal to torch's float32 run to float32 rounding."""
     torch = require("torch", "pip install torch==2.13.0 (the CPU wheel)")
     init, x, y = _toy_problem(np.random.default_rng(6))
@@ -181,6 +192,7 @@ def test_trajectory_float32_matches_torch():
     ours = AdamOneCycle(p, T, LR, WD, MOMS, DIV, PCT, grad_norm_clip=10.0)
     xt, yt = torch.tensor(x, dtype=torch.float32), torch.tensor(y, dtype=torch.float32)
     worst = 0.0
+    ours_steps, theirs_steps = [], []
     for _ in range(T):
         opt.zero_grad()
         _loss_torch(torch, tp, xt, yt, 1.0).backward()
@@ -202,12 +214,16 @@ def test_trajectory_float32_matches_torch():
             t = tp[k].detach().numpy()
             assert p[k].dtype == np.float32
             worst = max(worst, float(np.max(np.abs(p[k] - t))))
+            ours_steps.append(p[k].astype(np.float64).ravel())
+            theirs_steps.append(t.astype(np.float64).ravel())
             np.testing.assert_allclose(p[k], t, rtol=2e-6, atol=2e-7, err_msg=k)
             p[k][...] = t
+    xcheck.tolerance("float32 one-step updates", np.concatenate(ours_steps), np.concatenate(theirs_steps), 2e-6, 2e-7,
+                     "one float32 Adam step (sqrt, division)")
     print(f"float32: max |ours - torch| per step over {T} steps: {worst:.3e}")
 
 
-def test_upstream_leaf_module_groups_leave_mha_in_proj_alone():
+def test_upstream_leaf_module_groups_leave_mha_in_proj_alone(xcheck):
     """OpenPCDet builds adam_onecycle from flatten_model(model) (leaf modules only): MHA's own in_proj
     parameters are in no group. `skip=upstream_unoptimised(params)` reproduces that trajectory (float64,
     50 steps, torch's gradients fed to both sides), clipping over every parameter as upstream does."""
@@ -247,6 +263,7 @@ def test_upstream_leaf_module_groups_leave_mha_in_proj_alone():
     rng = np.random.default_rng(7)
     x = torch.tensor(rng.standard_normal((3, 5, 6)))
     worst = 0.0
+    ours_traj, theirs_traj = [], []
     for _ in range(T):
         opt.zero_grad()
         q = m.Q_linear(x)
@@ -267,6 +284,9 @@ def test_upstream_leaf_module_groups_leave_mha_in_proj_alone():
         ours.step()
         for n, t in m.named_parameters():
             worst = max(worst, float(np.max(np.abs(p[n] - t.detach().numpy()))))
+            ours_traj.append(np.array(p[n], dtype=np.float64).ravel())
+            theirs_traj.append(t.detach().numpy().astype(np.float64).ravel())
             np.testing.assert_allclose(p[n], t.detach().numpy(), rtol=1e-10, atol=1e-10, err_msg=n)
+    xcheck.tolerance("leaf-group trajectory", np.concatenate(ours_traj), np.concatenate(theirs_traj), 1e-10, 1e-10, TRAJ)
     assert "att.in_proj_weight" in names
     print(f"leaf-module groups: max |ours - torch| over {T} steps: {worst:.3e}")

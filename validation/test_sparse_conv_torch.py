@@ -2,8 +2,13 @@
 
 The sparse features are scattered into a dense grid, the dense op runs with the weight permuted from
 spconv's (Co, *k, Ci) to torch's (Co, Ci, *k) (transposed: (Ci, Co, *k)), and the sparse output must
-equal the dense output at the active output sites (<= 1e-12). For "conv" the output site set must equal
-the non-zero pattern of the dense convolution of the occupancy (all-ones kernel).
+equal the dense output at the active output sites. For "conv" the output site set must equal the
+non-zero pattern of the dense convolution of the occupancy (all-ones kernel): exact.
+
+Bound model (dot): every output, dx and dW entry is a float64 sum of at most n products (forward
+n = K * Ci + 1 with the bias, dx n = K * Co, dW n = the pairs of an offset, db n = V_out; torch's dense
+sum adds zeros, which are exact), so each side is within gamma_n * sum|terms| of the exact value and
+the two within twice that; sum|terms| is our sparse conv (and its backward) run on absolute values.
 """
 
 import numpy as np
@@ -11,7 +16,21 @@ import pytest
 
 from cmfiou_ref.ops.rulebook import build_rulebook, inverse_rulebook
 from cmfiou_ref.ops.sparse_conv import sparse_conv, sparse_conv_backward
+from cmfiou_ref.testing.bounds import dot_bound, pair_bound
 from validation._refs import require
+
+REFERENCE = "torch"
+DOT = "dot: 2 gamma_n sum|terms| (float64 sums of n products, any order)"
+
+
+def _bounds(x, w, rb, dout, bias=None):
+    """Per-element pair bounds of out, dx, dW, db from our conv and backward on absolute values."""
+    K, ci, co = rb.n_offsets, x.shape[1], w.shape[0]
+    out, cache = sparse_conv(np.abs(x), np.abs(w), rb, None if bias is None else np.abs(bias))
+    dx, dw, db = sparse_conv_backward(np.abs(dout), cache)
+    f64, pairs = np.float64, int(np.diff(rb.offset_start).max())
+    return (pair_bound(dot_bound(out, K * ci + 1, f64)), pair_bound(dot_bound(dx, K * co, f64)),
+            pair_bound(dot_bound(dw, pairs, f64)), None if db is None else pair_bound(dot_bound(db, dout.shape[0], f64)))
 
 CASES = [
     ("subm3d", (6, 7, 5), True, 3, 1, 1, 1),
@@ -42,7 +61,7 @@ def _at_sites(dense, indices):
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-def test_matches_dense_torch(case):
+def test_matches_dense_torch(case, xcheck):
     torch = require("torch", "pip install torch (the CPU wheel)")
     F = torch.nn.functional
     name, shape, subm, k, s, p, d = case
@@ -62,19 +81,18 @@ def test_matches_dense_torch(case):
     ref = conv(xd, wtt, torch.tensor(bias), stride=rb.stride, padding=rb.padding, dilation=rb.dilation)
     assert tuple(ref.shape[2:]) == rb.out_shape
     ref_sites = _at_sites(ref.detach().numpy(), rb.out_indices)
-    np.testing.assert_allclose(out, ref_sites, rtol=0, atol=1e-12)
 
     # gradients: dense backward of sum(ref[sites] * dout), read at the input sites
     dout = rng.standard_normal(out.shape)
     mask = torch.tensor(_dense(dout, rb.out_indices, rb.out_shape, 2))
     (ref * mask).sum().backward()
     dx, dw, db = sparse_conv_backward(dout, cache)
-    np.testing.assert_allclose(dx, _at_sites(xd.grad.numpy(), idx), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(dw, np.moveaxis(wtt.grad.numpy(), 1, -1), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(db, dout.sum(0), rtol=0, atol=1e-12)
-    print(f"{name}: max |out - torch| {np.abs(out - ref_sites).max():.1e}, "
-          f"|dx| {np.abs(dx - _at_sites(xd.grad.numpy(), idx)).max():.1e}, "
-          f"|dW| {np.abs(dw - np.moveaxis(wtt.grad.numpy(), 1, -1)).max():.1e}")
+    b_out, b_dx, b_dw, b_db = _bounds(x, w, rb, dout, bias)
+    xcheck.within("out", out, ref_sites, b_out, DOT)
+    xcheck.within("dx", dx, _at_sites(xd.grad.numpy(), idx), b_dx, DOT)
+    xcheck.within("dW", dw, np.moveaxis(wtt.grad.numpy(), 1, -1), b_dw, DOT)
+    xcheck.within("db", db, dout.sum(0), b_db, DOT)
+    print(f"{name}: " + ", ".join(f"{r['check']} {r['max_err']:.1e} ({r['ratio']:.1e} of bound)" for r in xcheck.rows))
 
     if not subm:
         occ = conv(torch.tensor(_dense(np.ones((idx.shape[0], 1)), idx, shape, 2)),
@@ -82,11 +100,12 @@ def test_matches_dense_torch(case):
                    stride=rb.stride, padding=rb.padding, dilation=rb.dilation)
         nz = np.argwhere(occ.numpy()[:, 0] > 0)
         got = rb.out_indices.astype(np.int64)
-        assert sorted(map(tuple, nz.tolist())) == sorted(map(tuple, got.tolist()))
+        xcheck.exact("out sites", np.array(sorted(map(tuple, got.tolist()))), np.array(sorted(map(tuple, nz.tolist()))),
+                     "exact: integer site set")
 
 
 @pytest.mark.parametrize("case", [c for c in CASES if not c[2]], ids=[c[0] for c in CASES if not c[2]])
-def test_inverse_matches_conv_transpose(case):
+def test_inverse_matches_conv_transpose(case, xcheck):
     torch = require("torch", "pip install torch (the CPU wheel)")
     F = torch.nn.functional
     name, shape, _, k, s, p, d = case
@@ -114,12 +133,12 @@ def test_inverse_matches_conv_transpose(case):
         for a, e in enumerate(extra):
             pad[2 * (D - 1 - a) + 1] = max(e, 0)
         ref = F.pad(ref, pad)[(slice(None), slice(None)) + tuple(slice(0, n) for n in irb.out_shape)]
-    np.testing.assert_allclose(out, _at_sites(ref.detach().numpy(), idx), rtol=0, atol=1e-12)
     dout = rng.standard_normal(out.shape)
     (ref * torch.tensor(_dense(dout, idx, irb.out_shape, 2))).sum().backward()
     dx, dw, _ = sparse_conv_backward(dout, cache)
-    np.testing.assert_allclose(dx, _at_sites(xd.grad.numpy(), irb.in_indices), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(dw, np.moveaxis(wtt.grad.numpy(), 0, -1), rtol=0, atol=1e-12)
-    print(f"inverse {name}: max |out - torch| {np.abs(out - _at_sites(ref.detach().numpy(), idx)).max():.1e}, "
-          f"|dx| {np.abs(dx - _at_sites(xd.grad.numpy(), irb.in_indices)).max():.1e}, "
-          f"|dW| {np.abs(dw - np.moveaxis(wtt.grad.numpy(), 0, -1)).max():.1e}")
+    b_out, b_dx, b_dw, _ = _bounds(x, w, irb, dout)
+    xcheck.within("out", out, _at_sites(ref.detach().numpy(), idx), b_out, DOT)
+    xcheck.within("dx", dx, _at_sites(xd.grad.numpy(), irb.in_indices), b_dx, DOT)
+    xcheck.within("dW", dw, np.moveaxis(wtt.grad.numpy(), 0, -1), b_dw, DOT)
+    print(f"inverse {name}: " + ", ".join(f"{r['check']} {r['max_err']:.1e} ({r['ratio']:.1e} of bound)"
+                                          for r in xcheck.rows))

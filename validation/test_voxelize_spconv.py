@@ -9,6 +9,7 @@ in float32 for float64 inputs too, so a float64 cloud is compared with spconv ru
 cast: identical voxels, coordinates, counts and ids, while our voxel contents keep the float64
 values. (spconv given a float64 tensor computes the quotient in double and stores float32 voxels;
 test_spconv_float64_tensor_differs shows that this is a different rule, which we do not follow.)
+Model: exact (integer voxel coordinates, counts, ids; voxel contents are copies of the input points).
 """
 
 
@@ -16,7 +17,10 @@ import numpy as np
 import pytest
 
 from cmfiou_ref.ops.voxelize import voxelize
+from cmfiou_ref.testing.bounds import ulp_bound
 from validation._refs import require
+
+REFERENCE = "spconv"
 
 SMALL_RANGE = [0.0, -40.0, -3.0, 70.4, 40.0, 1.0]
 SMALL_VOXEL = [0.4, 0.5, 0.25]  # a coarse grid (176 x 160 x 16): spconv's dense hash stays small
@@ -35,7 +39,7 @@ def _spconv(points32, voxel_size, pc_range, max_points, max_voxels):
     return v.numpy(), c.numpy(), n.numpy(), pid.numpy()
 
 
-def _compare(points, voxel_size, pc_range, max_points, max_voxels):
+def _compare(points, voxel_size, pc_range, max_points, max_voxels, xcheck=None):
     """Our result vs spconv's on the float32 cast; returns the max |difference| of the voxel contents."""
     ours = voxelize(points, pc_range, voxel_size, max_points, max_voxels, return_point_voxel_idx=True)
     ref = _spconv(points.astype(np.float32), voxel_size, pc_range, max_points, max_voxels)
@@ -43,11 +47,21 @@ def _compare(points, voxel_size, pc_range, max_points, max_voxels):
     rv, rc, rn, rpid = ref
     assert voxels.shape == rv.shape
     np.testing.assert_array_equal(coords[:, 0], 0)
-    np.testing.assert_array_equal(coords[:, 1:], rc)  # spconv: (z, y, x)
-    np.testing.assert_array_equal(num, rn)
-    np.testing.assert_array_equal(pvi, rpid)
-    # the same points in the same slots (float32 inputs: bit for bit)
-    np.testing.assert_array_equal(voxels.astype(np.float32), rv)
+    tag = f"{np.dtype(points.dtype).name} max_points {max_points} max_voxels {max_voxels}"
+    if xcheck is not None:
+        xcheck.exact(f"coords {tag}", coords[:, 1:], rc, "exact: integer coordinates")  # spconv: (z, y, x)
+        xcheck.exact(f"num_points {tag}", num, rn, "exact: integer counts")
+        xcheck.exact(f"point voxel id {tag}", pvi, rpid, "exact: integer ids")
+        # the same points in the same slots (float32 inputs: bit for bit)
+        xcheck.exact(f"voxels {tag}", voxels.astype(np.float32), rv, "exact: copies of the points (float32 cast)")
+        if voxels.dtype == np.float64:  # ours hold the float64 values, spconv's their float32 rounding
+            xcheck.within(f"voxel values {tag}", voxels, rv.astype(np.float64), ulp_bound(voxels, 0.5, np.float32),
+                          "ulp: half a float32 ulp (round to nearest of the same value)")
+    else:
+        np.testing.assert_array_equal(coords[:, 1:], rc)
+        np.testing.assert_array_equal(num, rn)
+        np.testing.assert_array_equal(pvi, rpid)
+        np.testing.assert_array_equal(voxels.astype(np.float32), rv)
     assert voxels.dtype == points.dtype
     return float(np.abs(voxels - rv.astype(voxels.dtype)).max()) if voxels.size else 0.0
 
@@ -68,18 +82,18 @@ def _cloud(rng, n, dtype):
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("limits", [(5, 40000), (2, 300), (1, 50)])
-def test_random_clouds_match_spconv(dtype, limits):
+def test_random_clouds_match_spconv(dtype, limits, xcheck):
     rng = np.random.default_rng(7)
     for trial in range(3):
         pts = _cloud(rng, 3000, dtype)
         # dense clusters so that max_points overflows
         pts[-500:, :3] = pts[-500, :3] + rng.uniform(0, 0.3, size=(500, 3))
-        err = _compare(pts, SMALL_VOXEL, SMALL_RANGE, *limits)
+        err = _compare(pts, SMALL_VOXEL, SMALL_RANGE, *limits, xcheck=xcheck)
         # float64 inputs: our voxels hold the float64 values, spconv's their float32 rounding
         assert err <= (0 if dtype == np.float32 else 4e-6 * 72)
 
 
-def test_real_frame_matches_spconv():
+def test_real_frame_matches_spconv(xcheck):
     from tests._kitti_paths import kitti_samples_dir
     from tests.test_voxelize import load_fov_frame
 
@@ -88,9 +102,9 @@ def test_real_frame_matches_spconv():
         pytest.skip("shared KITTI samples (../shared/data/kitti_samples) not present")
     pts, _ = load_fov_frame(root)
     # the upstream config: dense hash of 1408 x 1600 x 80 int32 (about 720 MB) inside spconv
-    assert _compare(pts, [0.05, 0.05, 0.05], SMALL_RANGE, 5, 40000) == 0.0
-    assert _compare(pts, [0.05, 0.05, 0.05], SMALL_RANGE, 5, 16000) == 0.0  # the training budget
-    err = _compare(pts.astype(np.float64) + 1e-9, [0.05, 0.05, 0.05], SMALL_RANGE, 5, 40000)
+    assert _compare(pts, [0.05, 0.05, 0.05], SMALL_RANGE, 5, 40000, xcheck) == 0.0
+    assert _compare(pts, [0.05, 0.05, 0.05], SMALL_RANGE, 5, 16000, xcheck) == 0.0  # the training budget
+    err = _compare(pts.astype(np.float64) + 1e-9, [0.05, 0.05, 0.05], SMALL_RANGE, 5, 40000, xcheck)
     assert err < 1e-5
 
 

@@ -76,3 +76,17 @@ def assert_within_bound(actual, desired, bound, name: str = "array"):
         raise AssertionError(
             f"{name}: {int(bad.sum())} of {desired.size} elements exceed the bound; worst at {worst}: "
             f"|{actual[worst]!r} - {desired[worst]!r}| = {err[worst]:.3e} > bound {b[worst]:.3e}")
+
+
+def chain_bound(envelope, ns, dtype, c: float = 1.0) -> np.ndarray:
+    """c * gamma_(sum ns) * envelope for a chain of sums of ns[0], ns[1], ... terms through 1-Lipschitz
+    maps (linear layers, ReLU, max, gathers), `envelope` the same chain run on absolute values.
+
+    (1 + gamma_a)(1 + gamma_b) <= 1 + gamma_(a+b) (Higham, Lemma 3.3), so the per-stage relative errors
+    compose into one gamma of the total count: a rigorous bound, not a first-order estimate."""
+    return c * gamma(int(sum(int(n) for n in ns)), dtype) * np.asarray(envelope, dtype=np.float64)
+
+
+def pair_bound(bound) -> np.ndarray:
+    """Two implementations each within `bound` of the exact value are within 2 * bound of each other."""
+    return 2.0 * np.asarray(bound, dtype=np.float64)

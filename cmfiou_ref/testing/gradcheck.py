@@ -17,6 +17,10 @@ Two modes, as torch.autograd.gradcheck / gradgradcheck do it:
 
 A mismatch raises `GradcheckError` naming the input, output and worst entry.
 Pass criterion per entry: |analytic - numeric| <= atol + rtol * |numeric|.
+
+`kinks=fn` (fn(inputs) -> {name: indicator}, see cmfiou_ref.testing.kinks): before any comparison, every
+perturbed input the check evaluates is shown to stay on the same smooth piece as x (the distance to each
+kink exceeds the step's reach), else `KinkError`: a check at a kink compares nothing meaningful.
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ from __future__ import annotations
 from typing import Callable, Dict, Iterable, Optional
 
 import numpy as np
+
+from .kinks import StencilKinks
 
 Arrays = Dict[str, np.ndarray]
 
@@ -46,8 +52,10 @@ def _loss(forward, inputs, douts):
 
 
 def numerical_jacobian(forward: Callable[[Arrays], Arrays], inputs: Arrays, wrt: Iterable[str],
-                       eps: float = 1e-6) -> Dict[tuple, np.ndarray]:
-    """Central-difference Jacobians {(out_name, in_name): (out.size, in.size)}."""
+                       eps: float = 1e-6, kinks=None) -> Dict[tuple, np.ndarray]:
+    """Central-difference Jacobians {(out_name, in_name): (out.size, in.size)}.
+
+    `kinks`: a `StencilKinks` checked at every perturbed input (None: no check)."""
     inputs = _as64(inputs)
     outs0 = forward(inputs)
     jac = {}
@@ -59,8 +67,12 @@ def numerical_jacobian(forward: Callable[[Arrays], Arrays], inputs: Arrays, wrt:
             orig = flat[i]
             flat[i] = orig + eps
             plus = forward(inputs)
+            if kinks is not None:
+                kinks.check(inputs, f"{name}[{i}] + eps")
             flat[i] = orig - eps
             minus = forward(inputs)
+            if kinks is not None:
+                kinks.check(inputs, f"{name}[{i}] - eps")
             flat[i] = orig
             for k in outs0:
                 cols[k][:, i] = (plus[k].astype(np.float64).reshape(-1)
@@ -102,7 +114,8 @@ def _compare(name: str, analytic: np.ndarray, numeric: np.ndarray, atol: float, 
 def gradcheck(forward: Callable[[Arrays], Arrays], backward: Callable[[Arrays, Arrays], Arrays],
               inputs: Arrays, wrt: Iterable[str], *, mode: str = "auto", eps: float = 1e-6,
               atol: float = 1e-7, rtol: float = 1e-6, rng: Optional[np.random.Generator] = None,
-              n_projections: int = 4, full_max_size: int = 400) -> float:
+              n_projections: int = 4, full_max_size: int = 400,
+              kinks: Optional[Callable[[Arrays], Dict[str, np.ndarray]]] = None) -> float:
     """Check `backward` against central differences of `forward` in float64.
 
     Args:
@@ -115,6 +128,8 @@ def gradcheck(forward: Callable[[Arrays], Arrays], backward: Callable[[Arrays, A
         atol, rtol: per-entry tolerance (STYLE.md defaults 1e-7 / 1e-6; looser needs a written reason).
         rng: Generator for the projection directions (default: seeded 0, so checks are reproducible).
         n_projections: number of random (u, v) pairs in projection mode.
+        kinks: fn(inputs) -> {name: indicator array} (cmfiou_ref.testing.kinks); every perturbed input
+            must keep each indicator further from 0 than the step moves it (else KinkError).
 
     Returns:
         The largest absolute difference seen. Raises GradcheckError on a mismatch.
@@ -125,12 +140,13 @@ def gradcheck(forward: Callable[[Arrays], Arrays], backward: Callable[[Arrays, A
         if inputs[n].dtype != np.float64:
             raise ValueError(f"gradcheck: input {n!r} is not a float array")
     outs0 = forward(inputs)
+    stencil = None if kinks is None else StencilKinks(kinks, inputs)
     if mode == "auto":
         small = all(inputs[n].size <= full_max_size for n in wrt) and all(v.size <= full_max_size for v in outs0.values())
         mode = "full" if small else "projection"
     worst = 0.0
     if mode == "full":
-        num = numerical_jacobian(forward, inputs, wrt, eps)
+        num = numerical_jacobian(forward, inputs, wrt, eps, kinks=stencil)
         ana = analytic_jacobian(forward, backward, inputs, wrt)
         for key in ana:
             worst = max(worst, _compare(f"d{key[0]}/d{key[1]}", ana[key], num[key], atol, rtol))
@@ -147,8 +163,12 @@ def gradcheck(forward: Callable[[Arrays], Arrays], backward: Callable[[Arrays, A
             orig = inputs[n].copy()
             inputs[n] = orig + eps * u
             lp = _loss(forward, inputs, douts)
+            if stencil is not None:
+                stencil.check(inputs, f"{n} + eps u")
             inputs[n] = orig - eps * u
             lm = _loss(forward, inputs, douts)
+            if stencil is not None:
+                stencil.check(inputs, f"{n} - eps u")
             inputs[n] = orig
             num = (lp - lm) / (2 * eps)
             worst = max(worst, _compare(f"v^T J u for {n}", np.array(ana), np.array(num), atol, rtol))
