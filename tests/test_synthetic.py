@@ -112,7 +112,7 @@ def test_synth_cli_writes_identical_trees(tmp_path):
     assert main(["synth", "--out", str(a), "--frames", "2", "--seed", "11"]) == 0
     assert main(["synth", "--out", str(b), "--frames", "2", "--seed", "11"]) == 0
     files = sorted(os.path.relpath(os.path.join(d, n), a) for d, _, ns in os.walk(a) for n in ns)
-    assert len(files) == 13  # 2 frames x 5 kinds + 3 split files
+    assert len(files) == 14  # 2 frames x 5 kinds + 3 split files + the run manifest (cmfiou_ref.executor)
     for rel in files:
         assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
     # the files read back through the readers and agree with the in-memory frame

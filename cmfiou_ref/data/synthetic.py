@@ -489,9 +489,14 @@ def write_dataset(root: str, frames: int, seed: int, progress: Optional[callable
         write_frame(root, fid, generate_frame(seed, i))
         if progress is not None:
             progress(i)
+    write_splits(root, ids)
+    return ids
+
+
+def write_splits(root: str, ids: List[str]) -> None:
+    """ImageSets/{train,val,trainval}.txt of a synthetic tree: the first half of `ids` train, the rest val."""
     n_train = (len(ids) + 1) // 2
     sets = os.path.join(root, "ImageSets")
     kitti.write_split(os.path.join(sets, "train.txt"), ids[:n_train])
     kitti.write_split(os.path.join(sets, "val.txt"), ids[n_train:])
     kitti.write_split(os.path.join(sets, "trainval.txt"), ids)
-    return ids
