@@ -3,6 +3,7 @@ import pytest
 
 from cmfiou_ref.ops import dense as D
 from cmfiou_ref.testing import gradcheck
+from cmfiou_ref.testing.kinks import max_gaps, relu_margins
 
 
 def _wrap(op, op_backward, names, grads, **kw):
@@ -87,7 +88,7 @@ def test_relu_gradcheck():
     x = rng.standard_normal((4, 6))
     x[np.abs(x) < 0.05] = 0.5  # margin from the kink
     fwd, bwd = _wrap(D.relu, D.relu_backward, ["x"], ["x"])
-    gradcheck(fwd, bwd, {"x": x}, ["x"], mode="full")
+    gradcheck(fwd, bwd, {"x": x}, ["x"], mode="full", kinks=lambda d: {"relu": relu_margins(d["x"])})
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -109,7 +110,7 @@ def test_pool_gradcheck(axis):
     x = rng.permutation(60).reshape(3, 4, 5) * 0.1  # distinct values: margin from max ties
     for op, op_b in ((D.max_pool, D.max_pool_backward), (D.mean_pool, D.mean_pool_backward)):
         fwd, bwd = _wrap(op, op_b, ["x"], ["x"], axis=axis)
-        gradcheck(fwd, bwd, {"x": x}, ["x"], mode="full")
+        gradcheck(fwd, bwd, {"x": x}, ["x"], mode="full", kinks=lambda d: {"max": max_gaps(d["x"], axis)})
         np.testing.assert_allclose(op(x, axis)[0], (np.max if op is D.max_pool else np.mean)(x, axis=axis),
                                    rtol=1e-14)
 
@@ -414,14 +415,14 @@ def test_projection_gradchecks_on_realistic_sizes():
     grid = rng.standard_normal((1, 16, 20, 18))
     grid[np.abs(grid) < 0.05] = 0.5  # relu: margin from the kink
     fwd, bwd = _wrap(D.relu, D.relu_backward, ["x"], ["x"])
-    gradcheck(fwd, bwd, {"x": grid}, ["x"], mode="projection")
+    gradcheck(fwd, bwd, {"x": grid}, ["x"], mode="projection", kinks=lambda d: {"relu": relu_margins(d["x"])})
     fwd, bwd = _wrap(D.zero_pad2d, D.zero_pad2d_backward, ["x"], ["x"], padding=1)
     gradcheck(fwd, bwd, {"x": grid}, ["x"], mode="projection")
     # (grid points x nsample x channels) as the RoI-grid pooling: max / mean over nsample
     pts = rng.permutation(216 * 16 * 8).reshape(216, 16, 8) * 1e-3  # distinct values: no max ties
     for op, op_b in ((D.max_pool, D.max_pool_backward), (D.mean_pool, D.mean_pool_backward)):
         fwd, bwd = _wrap(op, op_b, ["x"], ["x"], axis=1)
-        gradcheck(fwd, bwd, {"x": pts}, ["x"], mode="projection")
+        gradcheck(fwd, bwd, {"x": pts}, ["x"], mode="projection", kinks=lambda d: {"max": max_gaps(d["x"], 1)})
     fwd, bwd = _wrap(D.conv1x1, D.conv1x1_backward, ["x", "weight", "bias"], ["x", "weight", "bias"])
     gradcheck(fwd, bwd, {"x": grid, "weight": rng.standard_normal((18, 16)), "bias": rng.standard_normal(18)},
               ["x", "weight", "bias"], mode="projection")
@@ -465,3 +466,167 @@ def test_refusals_added_in_review():
     # torch allows stride <= output_padding < dilation; refused here, naming output_padding
     with pytest.raises(ValueError, match="output_padding"):
         D.conv_transpose2d(np.ones((1, 3, 4, 4)), np.ones((3, 2, 3, 3)), dilation=2, output_padding=1)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the fused BaseBEVBackbone path (bev_backbone) against the generic ops composed layer by layer
+
+
+def _bev_case(rng, dtype, c_in=3, filters=(3, 4), layer_nums=(1, 1), up=(2, 3), strides=(1, 2), ups=(1, 2)):
+    blocks, deblocks = [], []
+    c = c_in
+    for f, n, s in zip(filters, layer_nums, strides):
+        layers = []
+        for j in range(n + 1):
+            w = rng.standard_normal((f, c if j == 0 else f, 3, 3)).astype(dtype) * 0.5
+            bn = [(rng.random(f) + 0.5).astype(dtype), (rng.standard_normal(f) * 0.1).astype(dtype),
+                  (rng.standard_normal(f) * 0.1).astype(dtype), (rng.random(f) + 0.5).astype(dtype)]
+            layers.append((w, s if j == 0 else 1, *bn))
+        blocks.append(layers)
+        c = f
+    for f, u, s in zip(filters, up, ups):
+        w = rng.standard_normal((f, u, s, s)).astype(dtype) * 0.5
+        bn = [(rng.random(u) + 0.5).astype(dtype), (rng.standard_normal(u) * 0.1).astype(dtype),
+              (rng.standard_normal(u) * 0.1).astype(dtype), (rng.random(u) + 0.5).astype(dtype)]
+        deblocks.append((w, s, *bn))
+    return blocks, deblocks
+
+
+def _bev_naive(x, layers, training, momentum=0.01, eps=1e-3):
+    """The twin of bev_backbone: conv2d (padding 1) / conv_transpose2d, batch_norm2d, relu, concat."""
+    from cmfiou_ref.ops.batchnorm import batch_norm2d
+
+    blocks, deblocks = layers
+    ups = []
+    for blk, (wt, s, g, b, rm, rv) in zip(blocks, deblocks):
+        for w, stride, g2, b2, rm2, rv2 in blk:
+            x = D.relu(batch_norm2d(D.conv2d(x, w, None, stride=stride, padding=1)[0], g2, b2, rm2, rv2,
+                                    training=training, momentum=momentum, eps=eps)[0])[0]
+        u = D.conv_transpose2d(x, wt, None, stride=s)[0]
+        ups.append(D.relu(batch_norm2d(u, g, b, rm, rv, training=training, momentum=momentum, eps=eps)[0])[0])
+    return D.concat(ups, axis=1)[0]
+
+
+def _copy_layers(layers):
+    blocks, deblocks = layers
+    return ([[tuple(a.copy() if isinstance(a, np.ndarray) else a for a in l) for l in blk] for blk in blocks],
+            [tuple(a.copy() if isinstance(a, np.ndarray) else a for a in l) for l in deblocks])
+
+
+@pytest.mark.parametrize("training", [True, False])
+@pytest.mark.parametrize("tile", [None, 40])
+def test_bev_backbone_matches_the_layer_by_layer_twin(training, tile):
+    rng = np.random.default_rng(30)
+    layers = _bev_case(rng, np.float64)
+    x = rng.standard_normal((2, 3, 8, 6))
+    old = D.BEV_TILE_ELEMENTS, D.BEV_IM2ROW_ELEMENTS
+    try:
+        if tile is not None:
+            D.BEV_TILE_ELEMENTS = tile  # tap tiles of the 64-row minimum: 3 in the first layer of this 2 x 8 x 6 case
+            D.BEV_IM2ROW_ELEMENTS = 9 * 4 * 6 * 3  # im2row tiles of 3 output rows (2 or 3 tiles per image)
+        l1, l2 = _copy_layers(layers), _copy_layers(layers)
+        out, cache = D.bev_backbone(x, l1, training=training, momentum=0.01, eps=1e-3)
+        ref = _bev_naive(x, l2, training)
+        np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-12)
+        for la, lb in zip([l for blk in l1[0] for l in blk] + l1[1], [l for blk in l2[0] for l in blk] + l2[1]):
+            np.testing.assert_allclose(la[4], lb[4], rtol=1e-12, atol=1e-14)  # running statistics
+            np.testing.assert_allclose(la[5], lb[5], rtol=1e-12, atol=1e-14)
+
+        # gradients: v^T J u against central differences, inputs and every weight / BN affine parameter
+        def fwd(inp):
+            lay = _copy_layers(layers)
+            lay = _with(lay, inp)
+            return {"out": D.bev_backbone(inp["x"], lay, training=training, momentum=0.01, eps=1e-3)[0]}
+
+        def bwd(inp, d):
+            lay = _with(_copy_layers(layers), inp)
+            _, c = D.bev_backbone(inp["x"], lay, training=training, momentum=0.01, eps=1e-3)
+            dx, (bg, dg) = D.bev_backbone_backward(d["out"], c)
+            g = {"x": dx}
+            for i, blk in enumerate(bg):
+                for j, (dw, dgam, dbet) in enumerate(blk):
+                    g[f"b{i}.{j}.w"], g[f"b{i}.{j}.g"], g[f"b{i}.{j}.b"] = dw, dgam, dbet
+            for i, (dw, dgam, dbet) in enumerate(dg):
+                g[f"d{i}.w"], g[f"d{i}.g"], g[f"d{i}.b"] = dw, dgam, dbet
+            return g
+
+        inp = {"x": x}
+        for i, blk in enumerate(layers[0]):
+            for j, l in enumerate(blk):
+                inp[f"b{i}.{j}.w"], inp[f"b{i}.{j}.g"], inp[f"b{i}.{j}.b"] = l[0], l[2], l[3]
+        for i, l in enumerate(layers[1]):
+            inp[f"d{i}.w"], inp[f"d{i}.g"], inp[f"d{i}.b"] = l[0], l[2], l[3]
+        gradcheck(fwd, bwd, inp, list(inp), mode="projection", n_projections=2)
+    finally:
+        D.BEV_TILE_ELEMENTS, D.BEV_IM2ROW_ELEMENTS = old
+
+
+def _with(lay, inp):
+    blocks, deblocks = lay
+    blocks = [[(inp[f"b{i}.{j}.w"], l[1], inp[f"b{i}.{j}.g"], inp[f"b{i}.{j}.b"], l[4], l[5]) for j, l in enumerate(blk)]
+              for i, blk in enumerate(blocks)]
+    deblocks = [(inp[f"d{i}.w"], l[1], inp[f"d{i}.g"], inp[f"d{i}.b"], l[4], l[5]) for i, l in enumerate(deblocks)]
+    return blocks, deblocks
+
+
+def test_bev_backbone_float32_within_the_float64_bound_and_bad_input():
+    from cmfiou_ref.testing.bounds import gamma
+
+    rng = np.random.default_rng(31)
+    layers = _bev_case(rng, np.float64, c_in=16, filters=(8, 8), up=(8, 8))
+    x = rng.standard_normal((1, 16, 12, 10))
+    o64, _ = D.bev_backbone(x, _copy_layers(layers), training=False, momentum=0.01, eps=1e-3)
+    l32 = tuple(([[tuple(a.astype(np.float32) if isinstance(a, np.ndarray) else a for a in l) for l in blk]
+                  for blk in layers[0]], [tuple(a.astype(np.float32) if isinstance(a, np.ndarray) else a for a in l)
+                                          for l in layers[1]]))
+    o32, _ = D.bev_backbone(x.astype(np.float32), l32, training=False, momentum=0.01, eps=1e-3)
+    assert o32.dtype == np.float32
+    # first-order bound (testing/bounds.py): the net run on |x|, |W| and the BN maps' absolute values, times the
+    # summed gamma_n along the deepest chain (conv 9 * 16 terms, three convs of 9 * 8, the k2 deconv's 8, three
+    # BN roundings per layer), doubled for the float32 rounding of the inputs and weights themselves
+    env = _bev_envelope(x, layers)
+    n_sum = 9 * 16 + 3 * 9 * 8 + 8 + 3 * 5
+    np.testing.assert_array_less(np.abs(o32 - o64), 2 * gamma(n_sum, np.float32) * env + 1e-30)
+    with pytest.raises(ValueError, match="x"):
+        D.bev_backbone(np.zeros((0, 16, 12, 10)), _copy_layers(layers), training=False, momentum=0.01, eps=1e-3)
+    with pytest.raises(ValueError, match=r"blocks\[0\]\[0\].weight"):
+        D.bev_backbone(x[:, :3], _copy_layers(layers), training=False, momentum=0.01, eps=1e-3)
+
+
+def _bev_envelope(x, layers):
+    blocks, deblocks = layers
+    ups = []
+    a = np.abs(x)
+    for blk, (wt, s, g, b, rm, rv) in zip(blocks, deblocks):
+        for w, stride, g2, b2, rm2, rv2 in blk:
+            y = D.conv2d(a, np.abs(w), None, stride=stride, padding=1)[0]
+            k = np.abs(g2) / np.sqrt(rv2 + 1e-3)
+            a = y * k[None, :, None, None] + (np.abs(b2) + np.abs(rm2) * k)[None, :, None, None]
+        u = D.conv_transpose2d(a, np.abs(wt), None, stride=s)[0]
+        k = np.abs(g) / np.sqrt(rv + 1e-3)
+        ups.append(u * k[None, :, None, None] + (np.abs(b) + np.abs(rm) * k)[None, :, None, None])
+    return np.concatenate(ups, axis=1)
+
+
+def test_gemm_acc_blas_and_fallback_agree():
+    rng = np.random.default_rng(32)
+    for dt in (np.float32, np.float64):
+        big = rng.standard_normal((7, 20)).astype(dt)
+        a = big[:, 3:8]  # a column slice (lda 20), read in place
+        b = rng.standard_normal((9, 5)).astype(dt).T  # a transposed operand
+        c0 = rng.standard_normal((7, 9)).astype(dt)
+        want = c0.astype(np.float64) + a.astype(np.float64) @ b.astype(np.float64)
+        c = c0.copy()
+        D._gemm_acc(a, b, c, True)
+        bound = 2 * 6 * np.finfo(dt).eps * (np.abs(c0) + np.abs(a) @ np.abs(b))
+        assert np.all(np.abs(c - want) <= bound)
+        D._gemm_acc(a, b, c, False)
+        assert np.all(np.abs(c - a.astype(np.float64) @ b.astype(np.float64)) <= bound)
+        saved = list(D._CBLAS)
+        try:
+            D._CBLAS[:] = [None]  # the matmul + add fallback
+            c2 = c0.copy()
+            D._gemm_acc(a, b, c2, True)
+            assert np.all(np.abs(c2 - want) <= bound)
+        finally:
+            D._CBLAS[:] = saved

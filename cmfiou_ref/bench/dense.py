@@ -1,5 +1,7 @@
-"""`cmfiou-ref bench --ops dense`: Conv2d 3x3 on the BEV map, the whole BaseBEVBackbone forward and the
-RoI-head cross-attention, float32, with torch CPU's time for the same layers in the same run.
+"""`cmfiou-ref bench --ops dense`: Conv2d 3x3 on the BEV map, the whole BaseBEVBackbone (eval forward, and a
+training step: forward with batch statistics + backward) and the RoI-head cross-attention, float32, with
+torch CPU's time for the same layers in the same run. The backbone runs as models.BaseBEVBackbone runs it
+(ops.dense.bev_backbone, the fused channels-last path).
 
 Sizes (upstream_spec.md §3.1, §4.4): the BEV map is (1, C, 200, 176); the backbone is block0 = conv
 256->64 + 4 convs 64->64, block1 = conv s2 64->128 + 4 convs 128->128, deblock0 = ConvTranspose k1 s1
@@ -98,8 +100,19 @@ def _backbone_params(rng, dt):
     return blocks, deblocks
 
 
+def _bev_layers(blocks, deblocks):
+    """The bench's weights as ops.dense.bev_backbone takes them (what models.BaseBEVBackbone runs)."""
+    return ([[(w, s) + tuple(bn) for w, s, bn in layers] for layers in blocks],
+            [(w, s) + tuple(bn) for w, s, bn in deblocks])
+
+
 def _backbone_forward(x, blocks, deblocks):
-    """Ours: conv (zero padding 1) + BN eval + ReLU per layer, deblocks, concat (inference)."""
+    """Ours, as BaseBEVBackbone runs it in eval mode: the fused channels-last path of ops.dense."""
+    return D.bev_backbone(x, _bev_layers(blocks, deblocks), training=False, momentum=0.01, eps=1e-3)[0]
+
+
+def _backbone_forward_layers(x, blocks, deblocks):
+    """Ours, layer by layer: conv (zero padding 1) + BN eval + ReLU per layer, deblocks, concat (inference)."""
     ups = []
     for layers, (wt, s, bnp) in zip(blocks, deblocks):
         for w, stride, (g, b, rm, rv) in layers:
@@ -122,7 +135,7 @@ def _backbone_flops(h, w):
     return f
 
 
-def _torch_backbone(torch, blocks, deblocks):
+def _torch_backbone(torch, blocks, deblocks, train=False):
     nn = torch.nn
 
     def bn_module(c, p):
@@ -143,16 +156,22 @@ def _torch_backbone(torch, blocks, deblocks):
         de = nn.ConvTranspose2d(wt.shape[0], wt.shape[1], wt.shape[2], stride=s, bias=False)
         with torch.no_grad():
             de.weight.copy_(torch.from_numpy(wt))
-        mods.append((nn.Sequential(*seq).eval(), nn.Sequential(de, bn_module(wt.shape[1], bnp), nn.ReLU()).eval()))
+        mods.append((nn.Sequential(*seq).train(train), nn.Sequential(de, bn_module(wt.shape[1], bnp), nn.ReLU()).train(train)))
+
+    def forward(xt):
+        ups = []
+        x = xt
+        for block, deblock in mods:
+            x = block(x)
+            ups.append(deblock(x))
+        return torch.cat(ups, 1)
+
+    if train:
+        return forward
 
     def run(xt):
         with torch.no_grad():
-            ups = []
-            x = xt
-            for block, deblock in mods:
-                x = block(x)
-                ups.append(deblock(x))
-            return torch.cat(ups, 1)
+            return forward(xt)
 
     return run
 
@@ -217,6 +236,28 @@ def bench_dense(ctx):
     flops = _backbone_flops(h, w)
     t, ref, extra = _timed_case(ctx, lambda: _backbone_forward(x, blocks, deblocks), reference, gemm, flops, note_bb)
     recs.append(record("dense", "bev_backbone_fwd", f"(1,256,{h},{w})->256ch", t, ctx, flops=flops,
+                       reference=ref, extra=extra))
+    # the same forward layer by layer through the generic ops (conv2d, batch_norm2d, relu, ...): the "before"
+    t, ref, extra = _timed_case(ctx, lambda: _backbone_forward_layers(x, blocks, deblocks), reference, gemm, flops,
+                                note)
+    recs.append(record("dense", "bev_backbone_fwd_layerwise", f"(1,256,{h},{w})->256ch", t, ctx, flops=flops,
+                       reference=ref, extra=extra))
+    # training step: forward with batch statistics + the hand-written backward, vs torch autograd
+    lay = _bev_layers(blocks, deblocks)
+    dout = rng.standard_normal((1, 256, h, w)).astype(dt)
+
+    def ours_train():
+        out, cache = D.bev_backbone(x, lay, training=True, momentum=0.01, eps=1e-3)
+        return D.bev_backbone_backward(dout, cache)
+
+    reference = None
+    if torch is not None:
+        tbt = _torch_backbone(torch, blocks, deblocks, train=True)
+        xg = torch.from_numpy(x).requires_grad_(True)
+        dg = torch.from_numpy(dout)
+        reference = ("torch BaseBEVBackbone train", lambda: tbt(xg).backward(dg))
+    t, ref, extra = _timed_case(ctx, ours_train, reference, gemm, 3 * flops, note)
+    recs.append(record("dense", "bev_backbone_train_fwd_bwd", f"(1,256,{h},{w})->256ch", t, ctx, flops=3 * flops,
                        reference=ref, extra=extra))
 
     E, L = 256, 3

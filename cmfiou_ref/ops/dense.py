@@ -168,9 +168,12 @@ def conv1x1_backward(dout: np.ndarray, cache: Conv1x1Cache):
     d3 = dout.reshape(B, Co, P)
     # forward: out[b, o, p] = sum_i weight[o, i] * x[b, i, p] + bias[o]
     dx = np.matmul(cache.weight.T, d3).reshape((B, Ci) + cache.spatial)
-    dweight = np.zeros((Co, Ci), dtype=cache.weight.dtype)
+    dweight_t = np.zeros((Ci, Co), dtype=cache.weight.dtype)
     for b in range(B):  # batch order fixed: deterministic
-        dweight += d3[b] @ cache.x[b].T
+        # (Ci, P) @ (P, Co): the long reduction with the wider side as the GEMM's M (OpenBLAS's 2-thread
+        # split of a (Co = 72, P = 35200) @ (P, 256) product ran 30x slower under load than this orientation)
+        dweight_t += cache.x[b] @ d3[b].T
+    dweight = np.ascontiguousarray(dweight_t.T)
     dbias = d3.sum(axis=(0, 2)) if cache.has_bias else None
     return dx, dweight.reshape(cache.weight_shape), dbias
 
@@ -815,3 +818,586 @@ def concat_backward(dout: np.ndarray, cache: ConcatCache) -> List[np.ndarray]:
         index[cache.axis] = slice(int(a), int(b))
         pieces.append(np.ascontiguousarray(dout[tuple(index)]))
     return pieces
+
+
+# ---------------------------------------------------------------------------------------------------
+# The fused BaseBEVBackbone (models.backbone2d): channels-last padded buffers, tap GEMMs, BN + ReLU epilogues
+#
+# The same math as composing conv2d / batch_norm2d / relu / conv_transpose2d / concat above (the tests
+# compare the two), arranged so that no layer converts layouts or pads its input:
+#   - An activation lives in a "padded buffer" (B (H + 2) Wp + 2, C), Wp = W + 2: the B images stacked as one
+#     tall channels-last image with a zero border of one pixel (ZeroPad2d(1) / padding 1), two spare rows at
+#     the end. Pixel (b, y, x) is row (b (H + 2) + 1 + y) Wp + 1 + x.
+#   - The first layer reads its NCHW input zero-padded per channel (a "chw" buffer (Ci, B (H + 2) Wp + 2))
+#     through 9 tap GEMMs with transposed operands (no channels-last copy of the widest map): output row
+#     q = (b (H + 2) + y) Wp + x is sum_{ky, kx} X[:, q + ky Wp + kx]^T @ W[:, :, ky, kx]^T, the taps
+#     accumulated in order in the GEMM itself (beta = 1, `_gemm_acc`); rows with x >= W or between images
+#     are computed but never read.
+#   - Every other 3x3 convolution (stride 1 or ZeroPad + stride 2) gathers patches from the padded buffer
+#     (_im2row above, no bounds to test) tile by tile (BEV_IM2ROW_ELEMENTS) into one GEMM per tile.
+#   - BatchNorm2d + ReLU run as one serial pass (statistics over the valid pixels in (b, y, x) order, the
+#     reference order) that writes the next layer's padded buffer, or (deblocks) the NCHW output slice of
+#     the concatenation directly: ConvTranspose2d with kernel = stride = s is one channels-first GEMM to
+#     s*s*Co rows whose epilogue places pixel (b, s y + ky, s x + kx).
+#   - The backward reuses the buffers: the BN + ReLU backward recomputes xhat from the cached conv output,
+#     patches are rebuilt and scattered back (_row2im), taps accumulate into the input gradient in order.
+# Deterministic: serial kernels, tiles fixed by the geometry, BLAS splitting only its output.
+# ---------------------------------------------------------------------------------------------------
+
+BEV_TILE_ELEMENTS = 1 << 23
+"""Output rows x channels of one tap tile (32 MiB in float32, so the released 200 x 176 layers are one tile):
+each tile costs 9 BLAS calls, and every BLAS call is a round trip through OpenBLAS's thread pool, which on a
+loaded 2-core machine costs more than the extra memory traffic of a big tile (measured: 45 calls per layer
+ran 4x slower than 9 under load, equal when idle). Fixed by the geometry, never by the machine."""
+
+
+def _find_cblas():
+    """numpy's own OpenBLAS cblas_?gemm (the library numpy has loaded, so the same kernels and thread pool), or
+    None: then `_gemm_acc` falls back to matmul + add. Linux only (it reads /proc/self/maps);
+    CMFIOU_REF_NO_CBLAS=1 switches it off."""
+    import ctypes
+    import os
+
+    if os.environ.get("CMFIOU_REF_NO_CBLAS") == "1":
+        return None
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            paths = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and ln.split()[-1].startswith("/")})
+    except OSError:
+        return None
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for prefix, suffix, int_t in (("scipy_cblas_", "64_", ctypes.c_int64), ("cblas_", "64_", ctypes.c_int64),
+                                      ("scipy_cblas_", "", ctypes.c_int), ("cblas_", "", ctypes.c_int)):
+            try:
+                fns = {np.dtype(np.float32): (getattr(lib, f"{prefix}sgemm{suffix}"), ctypes.c_float),
+                       np.dtype(np.float64): (getattr(lib, f"{prefix}dgemm{suffix}"), ctypes.c_double)}
+            except AttributeError:
+                continue
+            for fn, real in fns.values():
+                fn.restype = None
+                fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, int_t, int_t, int_t, real, ctypes.c_void_p,
+                               int_t, ctypes.c_void_p, int_t, real, ctypes.c_void_p, int_t]
+            return fns
+    return None
+
+
+_CBLAS = []  # [fns or None], filled on first use
+
+
+def _blas_operand(a):
+    """(transposed, leading dimension) of a 2-D operand BLAS can read in place, or None."""
+    it = a.itemsize
+    r, c = a.shape
+    if a.strides[1] == it and a.strides[0] % it == 0 and a.strides[0] // it >= max(c, 1):
+        return False, a.strides[0] // it
+    if a.strides[0] == it and a.strides[1] % it == 0 and a.strides[1] // it >= max(r, 1):
+        return True, a.strides[1] // it
+    return None
+
+
+def _gemm_acc(a, b, c, accumulate):
+    """c = a @ b (accumulate False) or c += a @ b, into c in place: (M, K) @ (K, N) -> (M, N).
+
+    Through numpy's OpenBLAS with beta = 1 when reachable (no temporary, no separate add pass), else
+    matmul + add. Either way the GEMM's own summation order: the result depends on the machine's BLAS
+    kernel (within the dot-product bound), never on the thread count."""
+    if not _CBLAS:
+        _CBLAS.append(_find_cblas())
+    fns = _CBLAS[0]
+    oa, ob = _blas_operand(a), _blas_operand(b)
+    if (fns is not None and oa is not None and ob is not None and c.strides[1] == c.itemsize and a.dtype == c.dtype
+            and b.dtype == c.dtype and c.dtype in fns and a.shape[0] and b.shape[1] and a.shape[1]):
+        fn, _ = fns[c.dtype]
+        m, k = a.shape
+        n = b.shape[1]
+        fn(101, 112 if oa[0] else 111, 112 if ob[0] else 111, m, n, k, 1.0, a.ctypes.data, oa[1], b.ctypes.data, ob[1],
+           1.0 if accumulate else 0.0, c.ctypes.data, c.strides[0] // c.itemsize)
+        return
+    if accumulate:
+        c += a @ b
+    else:
+        np.matmul(a, b, out=c)
+
+
+class _Geo(NamedTuple):
+    B: int
+    H: int
+    W: int
+    sb: int  # rows between images
+    sy: int  # rows between image rows
+    base: int  # row of pixel (0, 0, 0)
+
+
+def _padded_geo(B, H, W):
+    wp = W + 2
+    return _Geo(B, H, W, (H + 2) * wp, wp, wp + 1)
+
+
+def _padded_rows(B, H, W):
+    return B * (H + 2) * (W + 2) + 2
+
+
+def _padded_buffer(B, H, W, C, dt):
+    """An (uninitialised) padded buffer with its border and spare rows zeroed (the epilogue fills the rest)."""
+    buf = np.empty((_padded_rows(B, H, W), C), dt)
+    v = buf[:B * (H + 2) * (W + 2)].reshape(B, H + 2, W + 2, C)
+    v[:, 0] = 0
+    v[:, H + 1] = 0
+    v[:, :, 0] = 0
+    v[:, :, W + 1] = 0
+    buf[B * (H + 2) * (W + 2):] = 0
+    return buf
+
+
+@njit
+def _bev_bn_stats(mean, var, y, B, H, W, sb, sy, base):
+    # mean, var: (C,) biased; y: (Q, C) rows of pixel (b, i, j) at base + b*sb + i*sy + j
+    C = y.shape[1]
+    acc = np.zeros(C, y.dtype)
+    for b in range(B):
+        for i in range(H):
+            for j in range(W):
+                q = base + b * sb + i * sy + j
+                for c in range(C):
+                    acc[c] += y[q, c]
+    M = B * H * W
+    for c in range(C):
+        mean[c] = acc[c] / M
+        acc[c] = 0
+    for b in range(B):
+        for i in range(H):
+            for j in range(W):
+                q = base + b * sb + i * sy + j
+                for c in range(C):
+                    d = y[q, c] - mean[c]
+                    acc[c] += d * d
+    for c in range(C):
+        var[c] = acc[c] / M
+
+
+@njit
+def _bev_bn_relu_forward(dst, y, mean, invstd, weight, bias, B, H, W, sb, sy, base, db, dy, dbase):
+    # dst: (Q', C) padded buffer (pixel at dbase + b*db + i*dy + j); y: (Q, C) conv output (base, sb, sy).
+    # Serial, as every kernel here: a parallel region between multi-threaded BLAS calls makes the two thread
+    # pools compete (measured 5-10x slower on a loaded 2-core machine)
+    C = y.shape[1]
+    for bi in range(B * H):
+        b = bi // H
+        i = bi - b * H
+        for j in range(W):
+            q = base + b * sb + i * sy + j
+            r = dbase + b * db + i * dy + j
+            for c in range(C):
+                v = weight[c] * ((y[q, c] - mean[c]) * invstd[c]) + bias[c]
+                dst[r, c] = v if v > 0 else 0.0
+
+
+@njit
+def _bev_bn_relu_backward(dy_out, dweight, dbias, ddst, dst, y, mean, invstd, weight, training,
+                          B, H, W, sb, sy, base, db, dy, dbase):
+    # dy_out: (Q, C) zeroed; dweight, dbias: (C,) zeroed; ddst, dst: (Q', C) padded (gradient, forward output)
+    C = y.shape[1]
+    for b in range(B):
+        for i in range(H):
+            for j in range(W):
+                q = base + b * sb + i * sy + j
+                r = dbase + b * db + i * dy + j
+                for c in range(C):
+                    # forward: dst = relu(out), out = weight * xhat + bias (derivative 0 at 0)
+                    if dst[r, c] > 0:
+                        g = ddst[r, c]
+                        dbias[c] += g
+                        dweight[c] += g * ((y[q, c] - mean[c]) * invstd[c])
+    M = B * H * W
+    for b in range(B):
+        for i in range(H):
+            for j in range(W):
+                q = base + b * sb + i * sy + j
+                r = dbase + b * db + i * dy + j
+                for c in range(C):
+                    g = ddst[r, c] if dst[r, c] > 0 else 0.0
+                    if training:
+                        # forward: xhat = (y - mean(y)) * invstd(y) over the M pixels
+                        xh = (y[q, c] - mean[c]) * invstd[c]
+                        dy_out[q, c] += weight[c] * invstd[c] * (g - dbias[c] / M - xh * (dweight[c] / M))
+                    else:
+                        dy_out[q, c] += weight[c] * invstd[c] * g
+
+
+@njit
+def _bev_up_stats(mean, var, g, B, H, W, s, sb, sy, base):
+    # mean, var: (Co,); g: (s*s*Co, Q) the deblock GEMM, channels first: row (ky*s + kx)*Co + c, column q of
+    # input pixel (b, i, j) = base + b*sb + i*sy + j, is output pixel (b, s*i + ky, s*j + kx); summed per
+    # channel in the output's raster order (b, row, column), the reference order
+    Co = mean.shape[0]
+    for c in range(Co):
+        acc = g[0, 0] * 0
+        for b in range(B):
+            for i in range(H):
+                for ky in range(s):
+                    for j in range(W):
+                        q = base + b * sb + i * sy + j
+                        for kx in range(s):
+                            acc += g[(ky * s + kx) * Co + c, q]
+        mu = acc / (B * H * W * s * s)
+        acc = mu * 0
+        for b in range(B):
+            for i in range(H):
+                for ky in range(s):
+                    for j in range(W):
+                        q = base + b * sb + i * sy + j
+                        for kx in range(s):
+                            d = g[(ky * s + kx) * Co + c, q] - mu
+                            acc += d * d
+        mean[c] = mu
+        var[c] = acc / (B * H * W * s * s)
+
+
+@njit
+def _bev_up_forward(out, c0, g, mean, invstd, weight, bias, B, H, W, s, sb, sy, base):
+    # out: (B, Ctot, s*H, s*W) NCHW, channels c0.. written; g as in _bev_up_stats; one (b, c) plane at a time
+    Co = mean.shape[0]
+    for bc in range(B * Co):
+        b = bc // Co
+        c = bc - b * Co
+        for i in range(H):
+            for ky in range(s):
+                row = g[(ky * s) * Co + c:(ky * s + s) * Co + c:Co]  # the s rows kx = 0..s-1
+                o = out[b, c0 + c, s * i + ky]
+                q0 = base + b * sb + i * sy
+                for j in range(W):
+                    for kx in range(s):
+                        v = weight[c] * ((row[kx, q0 + j] - mean[c]) * invstd[c]) + bias[c]
+                        o[s * j + kx] = v if v > 0 else 0.0
+
+
+@njit
+def _bev_up_backward(dg, dweight, dbias, dout, out, c0, g, mean, invstd, weight, training, B, H, W, s, sb, sy, base):
+    # dg: (s*s*Co, Q) zeroed; dweight, dbias: (Co,) zeroed; dout, out: (B, Ctot, s*H, s*W)
+    Co = mean.shape[0]
+    M = B * H * W * s * s
+    for c in range(Co):
+        sd = weight[c] * 0
+        sdh = sd
+        for b in range(B):
+            for i in range(H):
+                for ky in range(s):
+                    for j in range(W):
+                        q = base + b * sb + i * sy + j
+                        for kx in range(s):
+                            # forward: out = relu(weight * xhat + bias)
+                            if out[b, c0 + c, s * i + ky, s * j + kx] > 0:
+                                d = dout[b, c0 + c, s * i + ky, s * j + kx]
+                                sd += d
+                                sdh += d * ((g[(ky * s + kx) * Co + c, q] - mean[c]) * invstd[c])
+        dbias[c] += sd
+        dweight[c] += sdh
+        k = weight[c] * invstd[c]
+        for b in range(B):
+            for i in range(H):
+                for ky in range(s):
+                    for j in range(W):
+                        q = base + b * sb + i * sy + j
+                        for kx in range(s):
+                            r = (ky * s + kx) * Co + c
+                            d = dout[b, c0 + c, s * i + ky, s * j + kx] if out[b, c0 + c, s * i + ky, s * j + kx] > 0 else 0.0
+                            if training:
+                                xh = (g[r, q] - mean[c]) * invstd[c]
+                                dg[r, q] += k * (d - sd / M - xh * (sdh / M))
+                            else:
+                                dg[r, q] += k * d
+
+
+def _bn_statistics(stats_fn, args, C, dt, weight, running_mean, running_var, training, momentum, eps, M):
+    """(mean, invstd) of one BN: batch statistics (and the running update of ops.batchnorm) or running ones."""
+    if training:
+        if M <= 1:
+            raise InputError(f"x: training batch norm needs more than 1 value per channel, got {M}")
+        mean = np.empty(C, dt)
+        var = np.empty(C, dt)
+        stats_fn(mean, var, *args)
+        unbiased = var * dt.type(M / (M - 1))
+        running_mean[...] = momentum * mean + (1.0 - momentum) * running_mean
+        running_var[...] = momentum * unbiased + (1.0 - momentum) * running_var
+    else:
+        mean, var = running_mean, running_var
+    return mean, (1.0 / np.sqrt(var + dt.type(eps))).astype(dt)
+
+
+BEV_IM2ROW_ELEMENTS = 1 << 21
+"""Patch elements of one im2row tile of the fused path (8 MiB in float32, about 20 output rows of the released
+64-channel layers): a few BLAS calls per layer, each GEMM's patches still in the outer caches."""
+
+
+def _im2row_tile_rows(ci, ho, wo):
+    """Output rows per im2row tile (balanced, at least one), fixed by the geometry."""
+    step = max(1, BEV_IM2ROW_ELEMENTS // max(9 * ci * wo, 1))
+    n = -(-ho // step)
+    return -(-ho // n)
+
+
+def _tap_tile(co):
+    return max(64, BEV_TILE_ELEMENTS // max(co, 1))
+
+
+def _taps(k, wp):
+    return [ky * wp + kx for ky in range(k) for kx in range(k)]
+
+
+def _conv_taps(src, chw, wt, q_rows, wp, dt):
+    """Stride-1 k x k convolution of a padded buffer by taps: (q_rows, Co) channels-last output.
+
+    src: (L, Ci) padded buffer, or (Ci, L) with chw; wt: (k*k, Ci, Co) per-tap weights."""
+    co = wt.shape[2]
+    out = np.empty((q_rows, co), dt)
+    offs = _taps(int(round(np.sqrt(wt.shape[0]))), wp)
+    n = _tap_tile(co)
+    for q0 in range(0, q_rows, n):
+        q1 = min(q_rows, q0 + n)
+        o = out[q0:q1]
+        for k, off in enumerate(offs):
+            a = src[:, q0 + off:q1 + off].T if chw else src[q0 + off:q1 + off]
+            # forward: out[q] += X[q + off] @ W_tap
+            _gemm_acc(a, wt[k], o, k > 0)
+    return out
+
+
+def _conv_taps_backward(dy, src, chw, wt, wp, dt):
+    """(d src (src's shape), d wt (k*k, Ci, Co)) of _conv_taps for dy (q_rows, Co) (zero on unread rows)."""
+    q_rows, co = dy.shape
+    ci = wt.shape[1]
+    offs = _taps(int(round(np.sqrt(wt.shape[0]))), wp)
+    dsrc = np.zeros(src.shape, dt)
+    dwt = np.empty(wt.shape, dt)
+    for k, off in enumerate(offs):
+        a = src[:, off:off + q_rows] if chw else src[off:off + q_rows].T
+        # forward: out[q] += X[q + off] @ W_tap  ->  dW_tap = sum_q X[q + off]^T dy[q]
+        np.matmul(a, dy, out=dwt[k])
+    n = _tap_tile(max(co, ci))
+    for q0 in range(0, q_rows, n):
+        q1 = min(q_rows, q0 + n)
+        for k, off in enumerate(offs):
+            # forward: out[q] += X[q + off] @ W_tap  ->  dX[q + off] += dy[q] @ W_tap^T, taps in order
+            if chw:
+                _gemm_acc(wt[k], dy[q0:q1].T, dsrc[:, q0 + off:q1 + off], True)  # (Ci, n)
+            else:
+                _gemm_acc(dy[q0:q1], wt[k].T, dsrc[q0 + off:q1 + off], True)
+    return dsrc, dwt
+
+
+class _BEVLayerCache(NamedTuple):
+    kind: str  # "taps" (the first layer, stride 1, from the NCHW input), "im2row" (patches + GEMM), "up"
+    src: np.ndarray  # the conv input (padded buffer, or chw buffer for the first layer)
+    chw: bool
+    wt: np.ndarray  # taps: (9, Ci, Co); strided: (9 Ci, Co); up: (s*s*Co, Ci)
+    y: np.ndarray  # conv output before BN (channels-last rows; up: channels first (s*s*Co, L))
+    geo: _Geo  # where pixel (b, i, j) of y is
+    dst: Optional[np.ndarray]  # the BN + ReLU output buffer (padded), None for "up" (the NCHW output)
+    mean: np.ndarray
+    invstd: np.ndarray
+    weight: np.ndarray
+    in_hw: tuple  # (H, W) of the input image
+    stride: int
+    c0: int  # up: first output channel
+
+
+class BEVCache(NamedTuple):
+    blocks: list  # per block, per layer: _BEVLayerCache
+    deblocks: list
+    out: np.ndarray
+    x_shape: tuple
+    training: bool
+
+
+def _check_bev_layer(name, layer, dt):
+    w, stride, g, b, rm, rv = layer
+    check_float(f"{name}.weight", w, shape=(None, None, None, None), dtype=dt)
+    c = w.shape[0]
+    for k, v in (("weight", g), ("bias", b), ("running_mean", rm), ("running_var", rv)):
+        check_float(f"{name}.bn.{k}", v, dtype=dt)
+    return c
+
+
+def bev_backbone(x: np.ndarray, layers, *, training: bool, momentum: float, eps: float):
+    """The fused BaseBEVBackbone forward (see the section comment above).
+
+    Args:
+        x: (B, Ci, H, W) float32/float64, the BEV map (spatial_features).
+        layers: (blocks, deblocks): blocks[i] a list of (weight (Co, Ci, 3, 3), stride, bn weight, bn bias,
+            running_mean, running_var), the first with stride s_i (ZeroPad2d(1) + Conv2d s_i), the rest
+            stride 1; deblocks[i] = (weight (Ci, Co, s, s), s, bn ...), ConvTranspose2d kernel = stride = s.
+        training: batch statistics (running statistics updated in place) or running statistics.
+        momentum, eps: BatchNorm2d's.
+
+    Returns:
+        out (B, sum Co of the deblocks, H', W') and the cache for `bev_backbone_backward`.
+    """
+    x = check_float("x", x, shape=(None, None, None, None))
+    dt = x.dtype
+    blocks, deblocks = layers
+    if len(blocks) != len(deblocks) or not blocks:
+        raise InputError("layers: expected as many deblocks as blocks (at least one)")
+    B, C, H, W = x.shape
+    if B == 0 or H == 0 or W == 0:
+        raise InputError(f"x: expected a non-empty batch of maps, got shape {tuple(x.shape)}")
+    # the first layer's input: NCHW zero-padded per channel, (Ci, B (H + 2) Wp + 2)
+    src = np.zeros((C, _padded_rows(B, H, W)), dt)
+    src[:, :B * (H + 2) * (W + 2)].reshape(C, B, H + 2, W + 2)[:, :, 1:H + 1, 1:W + 1] = x.transpose(1, 0, 2, 3)
+    chw = True
+    bcaches, dcaches, ups = [], [], []
+    h, w = H, W
+    for bi, blk in enumerate(blocks):
+        lcs = []
+        for li, layer in enumerate(blk):
+            co = _check_bev_layer(f"blocks[{bi}][{li}]", layer, dt)
+            wgt, stride, g, b, rm, rv = layer
+            ci = wgt.shape[1]
+            if wgt.shape[2:] != (3, 3) or stride < 1 or (chw and src.shape[0] != ci) or (not chw and src.shape[1] != ci):
+                raise InputError(f"blocks[{bi}][{li}].weight: expected (Co, {src.shape[0 if chw else 1]}, 3, 3), "
+                                 f"got {tuple(wgt.shape)}")
+            if stride == 1 and chw:
+                # the first layer: 9 tap GEMMs straight from the zero-padded NCHW input (no channels-last copy)
+                wt = np.ascontiguousarray(wgt.transpose(2, 3, 1, 0)).reshape(9, ci, co)
+                y = _conv_taps(src, chw, wt, B * (h + 2) * (w + 2) - 2 * (w + 2), w + 2, dt)
+                geo = _Geo(B, h, w, (h + 2) * (w + 2), w + 2, 0)
+                ho, wo = h, w
+            else:
+                if chw:  # a strided first layer: gather from a channels-last copy of the padded input
+                    src = np.ascontiguousarray(src.T)
+                    chw = False
+                ho, wo = (h + 2 - 3) // stride + 1, (w + 2 - 3) // stride + 1
+                wt = np.ascontiguousarray(wgt.transpose(2, 3, 1, 0)).reshape(9 * ci, co)
+                y = np.empty((B * ho * wo, co), dt)
+                step = _im2row_tile_rows(ci, ho, wo)
+                rows = _scratch("bev_rows", step * wo * 9 * ci, dt)
+                for bb in range(B):
+                    img = src[bb * (h + 2) * (w + 2):(bb + 1) * (h + 2) * (w + 2)].reshape(h + 2, w + 2, ci)
+                    for y0 in range(0, ho, step):
+                        y1 = min(ho, y0 + step)
+                        r = rows[:(y1 - y0) * wo * 9 * ci].reshape((y1 - y0) * wo, 9 * ci)
+                        _im2row(r, img, y0, y1, 3, 3, stride, stride, 0, 0, 1, 1)
+                        # forward: y[q] = rows[q] @ wt, rows in (ky, kx, ci) order
+                        np.matmul(r, wt, out=y[(bb * ho + y0) * wo:(bb * ho + y1) * wo])
+                geo = _Geo(B, ho, wo, ho * wo, wo, 0)
+            mean, invstd = _bn_statistics(_bev_bn_stats, (y, B, ho, wo, geo.sb, geo.sy, geo.base), co, dt, g, rm, rv,
+                                          training, momentum, eps, B * ho * wo)
+            dst = _padded_buffer(B, ho, wo, co, dt)
+            pg = _padded_geo(B, ho, wo)
+            _bev_bn_relu_forward(dst, y, mean, invstd, g, b, B, ho, wo, geo.sb, geo.sy, geo.base, pg.sb, pg.sy, pg.base)
+            lcs.append(_BEVLayerCache("taps" if chw else "im2row", src, chw, wt, y, geo, dst, mean, invstd, g,
+                                      (h, w), stride, 0))
+            src, chw, h, w = dst, False, ho, wo
+        bcaches.append(lcs)
+        ups.append((src, h, w))
+    # deblocks: one GEMM each, the epilogue writes its slice of the NCHW concatenation
+    outs = []
+    for di, layer in enumerate(deblocks):
+        _check_bev_layer(f"deblocks[{di}]", layer, dt)
+        wgt, s, g, b, rm, rv = layer
+        src, h, w = ups[di]
+        ci, co = wgt.shape[:2]
+        if wgt.shape[2:] != (s, s) or ci != src.shape[1]:
+            raise InputError(f"deblocks[{di}].weight: expected ({src.shape[1]}, Co, {s}, {s}), got {tuple(wgt.shape)}")
+        outs.append((co, s * h, s * w))
+    if len({o[1:] for o in outs}) != 1:
+        raise InputError(f"x: the deblock outputs have different sizes {[o[1:] for o in outs]} (torch.cat fails too)")
+    out = np.empty((B, sum(o[0] for o in outs), outs[0][1], outs[0][2]), dt)
+    c0 = 0
+    for di, layer in enumerate(deblocks):
+        wgt, s, g, b, rm, rv = layer
+        src, h, w = ups[di]
+        ci, co = wgt.shape[:2]
+        wt = np.ascontiguousarray(wgt.transpose(2, 3, 1, 0)).reshape(s * s * co, ci)  # row (ky*s + kx)*Co + c
+        y = wt @ src.T  # (s*s*Co, L) on the padded geometry, channels first for the NCHW epilogue
+        pg = _padded_geo(B, h, w)
+        args = (y, B, h, w, s, pg.sb, pg.sy, pg.base)
+        mean, invstd = _bn_statistics(_bev_up_stats, args, co, dt, g, rm, rv, training, momentum, eps, B * h * w * s * s)
+        _bev_up_forward(out, c0, y, mean, invstd, g, b, B, h, w, s, pg.sb, pg.sy, pg.base)
+        dcaches.append(_BEVLayerCache("up", src, False, wt, y, pg, None, mean, invstd, g, (h, w), s, c0))
+        c0 += co
+    return out, BEVCache(bcaches, dcaches, out, x.shape, bool(training))
+
+
+def bev_backbone_backward(dout: np.ndarray, cache: BEVCache):
+    """(dx (B, Ci, H, W), (block grads, deblock grads)) for dout of the output's shape; every grad is
+    (d conv weight (its layout), d bn weight, d bn bias), in the order of `layers`."""
+    out = cache.out
+    dt = out.dtype
+    dout = np.ascontiguousarray(check_float("dout", dout, shape=out.shape, dtype=dt))
+    training = cache.training
+    B = out.shape[0]
+    # deblocks: d of each block's last activation (padded buffers)
+    dacts = []
+    dgrads = []
+    for dc in cache.deblocks:
+        h, w = dc.in_hw
+        s = dc.stride
+        co = dc.mean.shape[0]
+        ci = dc.src.shape[1]
+        dg = np.zeros(dc.y.shape, dt)
+        dw = np.zeros(co, dt)
+        db = np.zeros(co, dt)
+        _bev_up_backward(dg, dw, db, dout, out, dc.c0, dc.y, dc.mean, dc.invstd, dc.weight, training,
+                         B, h, w, s, dc.geo.sb, dc.geo.sy, dc.geo.base)
+        # forward: y = wt @ src^T
+        dwt = dg @ dc.src  # (s*s*Co, Ci)
+        dacts.append(dg.T @ dc.wt)  # (L, Ci)
+        dgrads.append((np.ascontiguousarray(dwt.reshape(s, s, co, ci).transpose(3, 2, 0, 1)), dw, db))
+    bgrads = [None] * len(cache.blocks)
+    carry = None  # d of the previous block's output, from the next block's first layer
+    for bi in reversed(range(len(cache.blocks))):
+        d = dacts[bi] if carry is None else dacts[bi] + carry
+        grads = []
+        for lc in reversed(cache.blocks[bi]):
+            co = lc.mean.shape[0]
+            dy = np.zeros(lc.y.shape, dt)
+            dw = np.zeros(co, dt)
+            db = np.zeros(co, dt)
+            g = lc.geo
+            pg = _padded_geo(B, g.H, g.W)
+            _bev_bn_relu_backward(dy, dw, db, d, lc.dst, lc.y, lc.mean, lc.invstd, lc.weight, training,
+                                  B, g.H, g.W, g.sb, g.sy, g.base, pg.sb, pg.sy, pg.base)
+            h, w = lc.in_hw
+            if lc.kind == "taps":
+                d, dwt = _conv_taps_backward(dy, lc.src, lc.chw, lc.wt, w + 2, dt)
+                ci = lc.wt.shape[1]
+                dweight = np.ascontiguousarray(dwt.reshape(3, 3, ci, co).transpose(3, 2, 0, 1))
+            else:
+                ci = lc.wt.shape[0] // 9
+                ho, wo = g.H, g.W
+                d = np.zeros(lc.src.shape, dt)
+                dwt = np.zeros(lc.wt.shape, dt)
+                step = _im2row_tile_rows(ci, ho, wo)
+                rows = _scratch("bev_rows", step * wo * 9 * ci, dt)
+                drows = _scratch("bev_drows", step * wo * 9 * ci, dt)
+                for bb in range(B):
+                    sl = slice(bb * (h + 2) * (w + 2), (bb + 1) * (h + 2) * (w + 2))
+                    img = lc.src[sl].reshape(h + 2, w + 2, ci)
+                    dimg = d[sl].reshape(h + 2, w + 2, ci)
+                    for y0 in range(0, ho, step):  # tiles in order: deterministic
+                        y1 = min(ho, y0 + step)
+                        n = (y1 - y0) * wo
+                        r = rows[:n * 9 * ci].reshape(n, 9 * ci)
+                        dr = drows[:n * 9 * ci].reshape(n, 9 * ci)
+                        _im2row(r, img, y0, y1, 3, 3, lc.stride, lc.stride, 0, 0, 1, 1)
+                        dyb = dy[(bb * ho + y0) * wo:(bb * ho + y1) * wo]
+                        # forward: y = rows @ wt
+                        _gemm_acc(r.T, dyb, dwt, True)
+                        np.matmul(dyb, lc.wt.T, out=dr)
+                        _row2im(dimg, dr, y0, y1, 3, 3, lc.stride, lc.stride, 0, 0, 1, 1)
+                dweight = np.ascontiguousarray(dwt.reshape(3, 3, ci, co).transpose(3, 2, 0, 1))
+            grads.append((dweight, dw, db))
+        bgrads[bi] = grads[::-1]
+        carry = d
+    # d is the gradient of the first layer's input buffer
+    Bx, C, H, W = cache.x_shape
+    first = cache.blocks[0][0]
+    if first.chw:
+        dx = d[:, :Bx * (H + 2) * (W + 2)].reshape(C, Bx, H + 2, W + 2)[:, :, 1:H + 1, 1:W + 1].transpose(1, 0, 2, 3)
+    else:
+        dx = d[:Bx * (H + 2) * (W + 2)].reshape(Bx, H + 2, W + 2, C)[:, 1:H + 1, 1:W + 1].transpose(0, 3, 1, 2)
+    return np.ascontiguousarray(dx), (bgrads, dgrads)

@@ -1,0 +1,185 @@
+"""Parameterised sparse layers of the 3D backbone (spconv convs, BatchNorm1d, post_act_block), each with
+an explicit forward / backward pair over `nn.sparse` functions.
+
+A layer registers its entries in a `Params` scope under upstream's state_dict names, holds references to
+those arrays (load_state_dict copies in place, so they stay valid), and has
+
+    y, cache = layer.forward(x, training)      # x, y: nn.sparse.SparseTensor
+    dx = layer.backward(dy, cache)             # dy, dx: (V, C) feature gradients, rows in tensor order
+
+Parameter gradients are accumulated into `Params.grads` under the entries' names.
+
+Layers (upstream `pcdet/models/backbones_3d/vc_enhance_backbone.py` / spconv names):
+- `SparseConv`: SubMConv{2,3}d ("subm"), SparseConv{2,3}d ("spconv"), SparseInverseConv{2,3}d
+  ("inverseconv"); bias-free (every upstream backbone conv is); weight (Co, *k, Ci) spconv 2.x layout,
+  torch's default init (kaiming_uniform, a = sqrt(5), fan_in = Ci * prod(k)), as spconv's
+  reset_parameters. `rulebook_from=` runs a strided conv on the rulebook another key already holds for
+  the same input sites and geometry (ResVC's d3_conv1 / resnet_layer pair: same output sites, so the
+  pairs are built once).
+- `BatchNorm1d`: over the V rows, upstream eps 1e-3 / momentum 0.01; running statistics updated in place
+  and `num_batches_tracked` incremented in training, as torch.
+- `PostActBlock`: upstream `post_act_block`, conv -> BN -> ReLU as `<leaf>.0` (conv), `<leaf>.1` (BN).
+- `Sequential`: a list of layers run in order (spconv.SparseSequential), backward in reverse.
+
+`alias_subm_rulebook(x, key, source_key)`: upstream gives some subm convs on the same sites different
+keys (ResVC's 3dsubm1 / 3dsubm2, 2dsubm1 / 2dsubm2), so spconv builds the same rulebook twice; aliasing
+the second key to the first one's rulebook gives the same pairs without the rebuild.
+"""
+
+from __future__ import annotations
+
+from typing import List, NamedTuple, Optional, Sequence
+
+import numpy as np
+
+from ..checks import InputError
+from ..ops import sparse_conv as _sc
+from ..ops.rulebook import as_tuple
+from . import init
+from . import sparse as nsp
+from .params import Scope
+
+BN_EPS = 1e-3
+BN_MOMENTUM = 0.01
+CONV_TYPES = ("subm", "spconv", "inverseconv")
+
+
+def alias_subm_rulebook(x: nsp.SparseTensor, key: str, source_key: str) -> None:
+    """Let `key` use the subm rulebook `source_key` holds for x's own sites (no-op otherwise)."""
+    rb = x.indice_dict.get(source_key)
+    if key in x.indice_dict or rb is None or rb.kind != "subm":
+        return
+    if rb.in_indices is x.indices or (rb.in_indices.shape == x.indices.shape
+                                      and np.array_equal(rb.in_indices, x.indices)):
+        x.indice_dict[key] = rb
+
+
+class SparseConv:
+    """One bias-free sparse convolution (see the module docstring)."""
+
+    def __init__(self, scope: Scope, leaf: str, ci: int, co: int, kernel_size, *, conv_type: str,
+                 stride=1, padding=0, indice_key: Optional[str] = None, ndim: int = 3,
+                 rulebook_from: Optional[str] = None, rng: np.random.Generator, dtype=np.float32):
+        if conv_type not in CONV_TYPES:
+            raise InputError(f"conv_type: expected one of {CONV_TYPES}, got {conv_type!r}")
+        if conv_type == "inverseconv" and indice_key is None:
+            raise InputError("indice_key: an inverse conv needs the key of the conv it inverts")
+        k = as_tuple("kernel_size", kernel_size, ndim, 1)
+        self.conv_type = conv_type
+        self.kernel_size = k
+        self.stride = as_tuple("stride", stride, ndim, 1)
+        self.padding = as_tuple("padding", padding, ndim, 0)
+        self.indice_key = indice_key
+        self.rulebook_from = rulebook_from
+        self.params = scope.params
+        self.name = scope.name(f"{leaf}.weight")
+        w = init.kaiming_uniform(rng, (co,) + k + (ci,), layout="spconv", dtype=dtype)
+        self.weight = scope.add(f"{leaf}.weight", w)
+
+    def _shared_rulebook(self, x: nsp.SparseTensor):
+        rb = x.indice_dict.get(self.rulebook_from) if self.rulebook_from is not None else None
+        if (rb is None or rb.kind != "conv" or rb.kernel_size != self.kernel_size or rb.stride != self.stride
+                or rb.padding != self.padding or rb.in_shape != x.spatial_shape
+                or not (rb.in_indices is x.indices or np.array_equal(rb.in_indices, x.indices))):
+            return None
+        return rb
+
+    def forward(self, x: nsp.SparseTensor, training: bool = False):
+        w = self.weight
+        if self.conv_type == "subm":
+            return nsp.subm_conv(x, w, indice_key=self.indice_key)
+        if self.conv_type == "inverseconv":
+            return nsp.inverse_conv(x, w, indice_key=self.indice_key)
+        rb = self._shared_rulebook(x)
+        if rb is None:
+            return nsp.sparse_conv(x, w, stride=self.stride, padding=self.padding, indice_key=self.indice_key)
+        out, cache = _sc.sparse_conv(x.features, w, rb)
+        if self.indice_key is not None and self.indice_key not in x.indice_dict:
+            x.indice_dict[self.indice_key] = rb
+        y = nsp.SparseTensor(out, rb.out_indices, rb.out_shape, x.batch_size, x.indice_dict, check=False)
+        return y, nsp.ConvCache(cache)
+
+    def backward(self, dy: np.ndarray, cache) -> np.ndarray:
+        dx, dw, _ = nsp.conv_backward(dy, cache)
+        self.params.accumulate_grad(self.name, dw)
+        return dx
+
+
+class BatchNorm1d:
+    """BatchNorm1d over the rows of a sparse tensor (upstream eps 1e-3, momentum 0.01)."""
+
+    def __init__(self, scope: Scope, leaf: str, num_features: int, *, dtype=np.float32,
+                 eps: float = BN_EPS, momentum: float = BN_MOMENTUM):
+        scope.batchnorm(leaf, int(num_features), dtype=dtype)
+        s = scope.scope(leaf)
+        self.params = scope.params
+        self.w_name, self.b_name = s.name("weight"), s.name("bias")
+        self.weight, self.bias = s["weight"], s["bias"]
+        self.running_mean, self.running_var = s["running_mean"], s["running_var"]
+        self.num_batches_tracked = s["num_batches_tracked"]
+        self.eps, self.momentum = float(eps), float(momentum)
+
+    def forward(self, x: nsp.SparseTensor, training: bool):
+        y, cache = nsp.batch_norm(x, self.weight, self.bias, self.running_mean, self.running_var,
+                                  training=bool(training), momentum=self.momentum, eps=self.eps)
+        if training:
+            self.num_batches_tracked[...] += 1
+        return y, cache
+
+    def backward(self, dy: np.ndarray, cache) -> np.ndarray:
+        dx, dw, db = nsp.batch_norm_backward(dy, cache)
+        self.params.accumulate_grad(self.w_name, dw)
+        self.params.accumulate_grad(self.b_name, db)
+        return dx
+
+
+class _BlockCache(NamedTuple):
+    conv: object
+    bn: object
+    relu: object
+
+
+class PostActBlock:
+    """Upstream post_act_block: conv (`<leaf>.0`) -> BatchNorm1d (`<leaf>.1`) -> ReLU."""
+
+    def __init__(self, scope: Scope, leaf: str, ci: int, co: int, kernel_size, *, conv_type: str,
+                 stride=1, padding=0, indice_key: Optional[str] = None, ndim: int = 3,
+                 rulebook_from: Optional[str] = None, rng: np.random.Generator, dtype=np.float32):
+        s = scope.scope(leaf)
+        self.conv = SparseConv(s, "0", ci, co, kernel_size, conv_type=conv_type, stride=stride, padding=padding,
+                               indice_key=indice_key, ndim=ndim, rulebook_from=rulebook_from, rng=rng, dtype=dtype)
+        self.bn = BatchNorm1d(s, "1", co, dtype=dtype)
+
+    def forward(self, x: nsp.SparseTensor, training: bool):
+        y, c_conv = self.conv.forward(x, training)
+        y, c_bn = self.bn.forward(y, training)
+        y, c_relu = nsp.relu(y)
+        return y, _BlockCache(c_conv, c_bn, c_relu)
+
+    def backward(self, dy: np.ndarray, cache: _BlockCache) -> np.ndarray:
+        d = nsp.relu_backward(dy, cache.relu)
+        d = self.bn.backward(d, cache.bn)
+        return self.conv.backward(d, cache.conv)
+
+
+class Sequential:
+    """Layers run in order (spconv.SparseSequential); backward in reverse."""
+
+    def __init__(self, layers: Sequence):
+        self.layers: List = list(layers)
+
+    def forward(self, x: nsp.SparseTensor, training: bool):
+        caches = []
+        for layer in self.layers:
+            x, c = layer.forward(x, training)
+            caches.append(c)
+        return x, caches
+
+    def backward(self, dy: np.ndarray, caches) -> np.ndarray:
+        for layer, c in zip(reversed(self.layers), reversed(caches)):
+            dy = layer.backward(dy, c)
+        return dy
+
+
+__all__ = ["SparseConv", "BatchNorm1d", "PostActBlock", "Sequential", "alias_subm_rulebook",
+           "BN_EPS", "BN_MOMENTUM"]
