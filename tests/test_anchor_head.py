@@ -1,12 +1,12 @@
-import numba
 import numpy as np
 import pytest
 
+from cmfiou_ref.testing.threads import assert_bit_identical_across_threads
 from cmfiou_ref.checks import InputError
 from cmfiou_ref.models.anchor_head import AnchorHeadSingle, anchor_mask_cells
 from cmfiou_ref.nn.params import Params
 from cmfiou_ref.ops.losses import RPN_BETA
-from cmfiou_ref.testing import assert_bit_identical, gradcheck
+from cmfiou_ref.testing import gradcheck
 
 from .test_backbone2d import RELEASED_HEAD
 
@@ -248,16 +248,7 @@ def test_bit_identical_1_and_2_threads():
         g = h.backward(d, c)["spatial_features_2d"]
         return [np.array(loss), out["batch_box_preds"], g] + list(p.grads.values())
 
-    old = numba.get_num_threads()
-    try:
-        numba.set_num_threads(1)
-        one = run()
-        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
-        two = run()
-    finally:
-        numba.set_num_threads(old)
-    for a, b in zip(one, two):
-        assert_bit_identical(a, b)
+    assert_bit_identical_across_threads(run)
 
 
 def test_bad_config_names_the_key():

@@ -1,15 +1,15 @@
 import json
 import pathlib
 
-import numba
 import numpy as np
 import pytest
 
+from cmfiou_ref.testing.threads import assert_bit_identical_across_threads
 from cmfiou_ref.checks import InputError
 from cmfiou_ref.models.anchor_head import AnchorHeadSingle
 from cmfiou_ref.models.backbone2d import BaseBEVBackbone
 from cmfiou_ref.nn.params import Params
-from cmfiou_ref.testing import assert_bit_identical, gradcheck
+from cmfiou_ref.testing import gradcheck
 
 STATE_DICT_JSON = pathlib.Path(__file__).resolve().parents[2] / "shared/design/upstream_state_dict/released_cpviou.json"
 
@@ -165,16 +165,7 @@ def test_bit_identical_1_and_2_threads(training):
         dx = bb.backward({"spatial_features_2d": d}, c)["spatial_features"]
         return [out["spatial_features_2d"], dx] + [v for v in p.grads.values()]
 
-    old = numba.get_num_threads()
-    try:
-        numba.set_num_threads(1)
-        one = run()
-        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
-        two = run()
-    finally:
-        numba.set_num_threads(old)
-    for a, b in zip(one, two):
-        assert_bit_identical(a, b)
+    assert_bit_identical_across_threads(run)
 
 
 def test_float32_matches_float64():

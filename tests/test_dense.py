@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from cmfiou_ref.testing.threads import assert_bit_identical_across_threads
 from cmfiou_ref.ops import dense as D
 from cmfiou_ref.testing import gradcheck
 from cmfiou_ref.testing.kinks import max_gaps, relu_margins
@@ -365,10 +366,7 @@ def test_elementwise_dtype_stable_and_nan(dtype):
 
 
 def test_bit_identical_for_any_thread_count():
-    import numba
-
     from cmfiou_ref.ops.batchnorm import batch_norm2d, batch_norm_backward
-    from cmfiou_ref.testing import assert_bit_identical
 
     rng = np.random.default_rng(17)
     x = rng.standard_normal((2, 5, 9, 7)).astype(np.float32)
@@ -382,16 +380,7 @@ def test_bit_identical_for_any_thread_count():
         bo, bc = batch_norm2d(out, *p[:2], p[2].copy(), p[3].copy(), training=True, momentum=0.1, eps=1e-5)
         return (out, g[0], g[1], bo) + batch_norm_backward(d, bc)
 
-    old = numba.get_num_threads()
-    try:
-        numba.set_num_threads(1)
-        one = run()
-        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
-        two = run()
-    finally:
-        numba.set_num_threads(old)
-    for a, b in zip(one, two):
-        assert_bit_identical(a, b)
+    assert_bit_identical_across_threads(run)
 
 
 def test_concat_gradcheck():
