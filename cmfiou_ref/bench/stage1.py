@@ -1,0 +1,204 @@
+"""`cmfiou-ref bench --ops stage1`: the detector's first stage of the `paper` config on KITTI 000000.
+
+Input: the shared frame 000000 (../shared/data/kitti_samples) through data.dataset in test mode: camera
+FOV crop, pseudo points from the built-in depth completion (IP-Basic style, data.depth_completion),
+height cut, la_sampling2, the 10-bin test-time discard (seeded), both point sets voxelized separately
+(0.05 m, 5 points, 40000 voxels each). Without the shared samples: a synthetic frame (data.synthetic).
+Model: `build_detector(load_config("paper"), seed=0)` (float32, seeded weights, eval mode).
+--quick: the `tiny` config on a synthetic frame (a smoke run).
+
+Records (medians over --repeat):
+    - "forward": the whole first stage, vfe -> dense_head (maps, decoding, anchor mask, proposals);
+      reference: the torch twin (validation/twin, same weights) from voxel_features to the decoded boxes
+      (no VFE, no NMS: the twin has neither), so the ratio slightly favours the twin;
+    - one row per stage (vfe, backbone_3d, map_to_bev_module, backbone_2d, dense_head), each timed on the
+      stage's own inputs; the twin's counterpart as the reference where it has one (dense_head: its 1x1
+      convs + decoding + anchor mask, ours also runs the proposal layer);
+    - "backward": one training step's backward of ours (no reference: the twin's autograd CPU backward
+      through spconv is not like for like).
+spconv runs at torch 1 thread (its only correct CPU setting); the twin's dense torch layers run at the
+machine's torch threads (torch.get_num_threads() at import, printed in `extra`). Our numba threads:
+NUMBA_NUM_THREADS / the machine's cores.
+
+Peak memory, measured in a separate, untimed forward, both in `extra` of the forward row:
+`tracemalloc_peak_mib` = the peak of the Python and numpy allocations during that forward (numpy reports
+its buffers to tracemalloc; arrays a numba kernel allocates itself, through numba's NRT, are not traced,
+so this is a lower bound of the stage's own peak); `ru_maxrss_mib` = the process's resident high-water
+mark (resource.getrusage ru_maxrss) after the run, absolute, so an upper bound: it includes the
+interpreter, numba's compiled code, torch, the twin and its copy of the weights.
+
+The twin lives in validation/ (it needs torch and spconv, validation extras); it is imported here lazily,
+only inside the bench function, from the repository checkout (reference None when it cannot be imported).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+
+from ._kitti import kitti_training_dir
+from .registry import bench, record
+
+_REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _batch(cfg, quick):
+    """(batch, description) for the config: KITTI 000000 in test mode, else a synthetic frame."""
+    from ..models import config as C
+    from ..models.detector import synthetic_batch
+
+    root = None if quick else kitti_training_dir()
+    if root is None:
+        return synthetic_batch(cfg, seed=0, indices=(0,)), "synthetic frame 0 (seed 0)"
+    from ..data.dataset import KittiDataset, collate
+
+    d = C.derived(cfg)
+    ds = KittiDataset(os.path.dirname(root), ids=["000000"], point_cloud_range=d["point_cloud_range"],
+                      voxel_size=d["voxel_size"], max_points_per_voxel=d["max_points_per_voxel"],
+                      max_voxels=d["max_number_of_voxels"]["test"],
+                      discard_rate=cfg["DATA_CONFIG"]["INPUT_DISCARD_RATE"], use_van=cfg["DATA_CONFIG"]["USE_VAN"])
+    return collate([ds[0]]), "KITTI 000000 (FOV, built-in depth completion, test-time discard)"
+
+
+def _twin(cfg, det):
+    """(torch, twin module with det's weights, spconv_threads) or None when torch / spconv / the twin are absent."""
+    try:
+        import torch  # noqa: F401
+
+        if _REPO not in sys.path and os.path.isfile(os.path.join(_REPO, "validation", "twin", "__init__.py")):
+            sys.path.append(_REPO)
+        from validation.twin import Stage1Twin
+        from validation.twin._torch import spconv_threads
+    except Exception:  # noqa: BLE001 - any import failure means "no reference"
+        return None
+    twin = Stage1Twin(cfg["MODEL"], det.model_info).float()
+    twin.load_numpy(det.state_dict())
+    twin.eval()
+    return torch, twin, spconv_threads
+
+
+def _median(fn, repeat, warmup=True):
+    if warmup:
+        fn()
+    ts = []
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return {"median_s": float(np.median(ts)), "min_s": float(np.min(ts)), "max_s": float(np.max(ts)), "times": ts}
+
+
+def _peak_memory(fn):
+    import resource
+
+    tracemalloc.start()
+    try:
+        fn()
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    return {"tracemalloc_peak_mib": round(peak / 2 ** 20, 1), "ru_maxrss_mib": round(rss, 1)}
+
+
+@bench("stage1")
+def bench_stage1(ctx):
+    from ..models import build_detector, load_config
+
+    name = "tiny" if ctx.quick else "paper"
+    cfg = load_config(name)
+    det = build_detector(cfg, seed=0)
+    batch, what = _batch(cfg, ctx.quick)
+    repeat = 2 if ctx.quick else ctx.repeat
+    out, _ = det.forward(batch, training=False)
+    nv, nvm = len(batch["voxel_coords"]), len(batch["voxel_coords_mm"])
+    size = f"V={nv} V_mm={nvm}"
+    twin = _twin(cfg, det)
+    records = []
+
+    # ---- the twin's stages on the same inputs (torch tensors prepared once, not timed)
+    tw = {}
+    if twin is not None:
+        torch, tmod, spconv_threads = twin
+        vf = torch.as_tensor(out["voxel_features"])
+        vc = torch.as_tensor(out["voxel_coords"])
+        vfm = torch.as_tensor(out["voxel_features_mm"])
+        vcm = torch.as_tensor(out["voxel_coords_mm"])
+        calib = batch["calib"]
+        bs = int(batch["batch_size"])
+        with torch.no_grad():
+            enc = tmod.backbone_3d(vf, vc, bs, vfm, vcm, calib)["encoded_spconv_tensor"]
+            sf = tmod.map_to_bev_module(enc)
+            sf2 = tmod.backbone_2d(sf)
+        pts = batch["points"]
+        from validation.twin.head import anchor_mask_from_points
+
+        fms = tmod.dense_head.feature_map_size
+        cell = np.asarray(det.model_info["voxel_size"][:2]) * 8
+
+        def t_b3d():
+            with torch.no_grad():
+                return tmod.backbone_3d(vf, vc, bs, vfm, vcm, calib)
+
+        def t_bev():
+            with torch.no_grad(), spconv_threads():
+                return tmod.map_to_bev_module(enc)
+
+        def t_b2d():
+            with torch.no_grad():
+                return tmod.backbone_2d(sf)
+
+        def t_head(x=None):
+            with torch.no_grad():
+                maps = tmod.dense_head(sf2 if x is None else x)
+                anchor_mask_from_points(pts, bs, fms, det.model_info["point_cloud_range"], cell)
+                return tmod.dense_head.generate_predicted_boxes(*maps)
+
+        def t_all():
+            with torch.no_grad():
+                e = tmod.backbone_3d(vf, vc, bs, vfm, vcm, calib)["encoded_spconv_tensor"]
+                with spconv_threads():
+                    s = tmod.map_to_bev_module(e)
+                return t_head(tmod.backbone_2d(s))
+
+        tw = {"backbone_3d": t_b3d, "map_to_bev_module": t_bev, "backbone_2d": t_b2d, "dense_head": t_head,
+              "forward": t_all}
+        ref_name = f"torch twin (spconv 1 thread, dense {torch.get_num_threads()} threads)"
+
+    def ref(key):
+        if key not in tw:
+            return None
+        return {"name": ref_name, "median_s": _median(tw[key], repeat)["median_s"]}
+
+    # ---- the whole forward, then each stage on its own inputs
+    t_fwd = _median(lambda: det.forward(batch, training=False), repeat, warmup=False)  # compiled by the first run
+    extra = {"config": name, "input": what, "numba_threads": int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count())),
+             "rois": int(out["rois"].shape[1]) if "rois" in out else None}
+    extra.update(_peak_memory(lambda: det.forward(batch, training=False)))
+    if twin is not None:
+        extra["torch_threads"] = twin[0].get_num_threads()
+    stage_rows = []
+    for stage in det.module_list:
+        inputs = stage.take_inputs(out)
+        t = _median(lambda s=stage, i=inputs: s.forward(i, False), repeat, warmup=False)
+        stage_rows.append(record("stage1", f"{name} {stage.name}", size, t, ctx, reference=ref(stage.name)))
+    records.append(record("stage1", f"{name} forward", size, t_fwd, ctx, reference=ref("forward"), extra=extra))
+    records.extend(stage_rows)
+    extra["stage_share"] = {r["case"].split()[-1]: round(r["median_s"] / t_fwd["median_s"], 3) for r in stage_rows}
+
+    # ---- one training step's backward (ours; the loss needs gt_boxes)
+    if "gt_boxes" in batch and np.any(batch["gt_boxes"]):
+        fwd, caches = det.forward(batch, training=True)
+        _, _, d_out = det.get_training_loss(fwd, caches)
+
+        def back():
+            det.zero_grad()
+            det.backward(d_out, caches)
+
+        records.append(record("stage1", f"{name} backward", size, _median(back, repeat, warmup=False), ctx,
+                              extra={"note": "training-mode caches; no reference"}))
+    return records
