@@ -167,20 +167,21 @@ def test_bad_input():
         batch_norm_backward(np.array([[np.inf, 0], [0, 0], [0, 0]]), cache)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @pytest.mark.parametrize("training", [True, False])
-def test_transposed_row_layout_is_bit_identical(monkeypatch, training):
+def test_native_row_kernels_are_bit_identical_to_the_view_layout(monkeypatch, training, dtype):
     from cmfiou_ref.ops import batchnorm as bn_module
 
     rng = np.random.default_rng(10)
-    x = rng.standard_normal((300, 5)).astype(np.float32)
-    p = {k: v.astype(np.float32) for k, v in _params(rng, 5).items()}
-    d = rng.standard_normal(x.shape).astype(np.float32)
+    x = (rng.standard_normal((300, 5)) * 3 + 1).astype(dtype)
+    p = {k: v.astype(dtype) for k, v in _params(rng, 5).items()}
+    d = rng.standard_normal(x.shape).astype(dtype)
     results = []
-    for threshold in (10 ** 9, 1):  # strided (N, C, 1) view, then the (1, C, N) transposed copy
-        monkeypatch.setattr(bn_module, "ROWS_TRANSPOSE_MIN", threshold)
+    for as_view in (True, False):  # the (N, C, 1) view through the image kernels, then the native (N, C) kernels
+        monkeypatch.setattr(bn_module, "_ROWS_AS_VIEW", as_view)
         rm, rv = p["running_mean"].copy(), p["running_var"].copy()
         out, cache = batch_norm(x, p["weight"], p["bias"], rm, rv, training=training, momentum=0.1, eps=1e-5)
-        assert cache.rows_transposed == (threshold == 1)
+        assert cache.rows == (not as_view)
         results.append((out, rm, rv) + batch_norm_backward(d, cache))
     for a, b in zip(*results):
         np.testing.assert_array_equal(a, b)

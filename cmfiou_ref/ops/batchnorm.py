@@ -15,11 +15,13 @@ Mirrors torch.nn.BatchNorm1d on (N, C) and torch.nn.BatchNorm2d on (B, C, H, W) 
 momentum 0.01 in the BEV backbone and spconv blocks; eps 1e-5, momentum 0.1 in the RoI head MLPs).
 `num_batches_tracked` is the parameter container's business, not this op's.
 
-Shape letters: N rows, B batch, C channels, H, W spatial. Both forms run the same kernels on a
-(B, C, S) view: rows are (N, C, 1) (or, from ROWS_TRANSPOSE_MIN rows on, a (1, C, N) transposed copy,
-same summation order), images are (B, C, H*W); every sum runs serially over (b, s) in index order
-inside one channel, and channels are spread over threads (each written by one iteration), so results
-are bit-identical for any NUMBA_NUM_THREADS.
+Shape letters: N rows, B batch, C channels, H, W spatial. Images run on a (B, C, S = H*W) view with
+channels spread over threads (each written by one iteration). Rows run natively on (N, C) (no transposed
+copies): the statistics and the backward sums are serial loops over the rows in index order that keep C
+running sums (so every channel's sum has the same order as over the (N, C, 1) view, `_ROWS_AS_VIEW`,
+which the tests compare bit for bit), and the element-wise passes are spread over rows (each row written
+by one iteration; per element the same operations in the same types). So results are bit-identical for
+any NUMBA_NUM_THREADS.
 
 Edge rules:
     - training needs M > 1 values per channel (torch raises too); ValueError naming `x` otherwise.
@@ -37,7 +39,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .._jit import pjit, prange
+from .._jit import njit, pjit, prange
 from ..checks import InputError, check_float, check_scalar
 
 
@@ -100,29 +102,83 @@ def _bn_backward(dx, dweight, dbias, dout, xhat, invstd, weight, training):
                     dx[b, c, s] += g * dout[b, c, s]
 
 
+@njit
+def _bn_stats_rows(mean, var, x):
+    # mean: (C,), var: (C,) biased, x: (N, C); per channel the order and types of `_bn_stats` on (N, C, 1)
+    N, C = x.shape
+    acc = np.zeros(C, np.float64)  # `x[0, c, 0] * 0` in _bn_stats: a float64 zero for either dtype
+    for n in range(N):
+        for c in range(C):
+            acc[c] += x[n, c]
+    mu = np.empty(C, np.float64)  # `acc / (B * S)` in _bn_stats is float64 for either dtype (x / int64)
+    for c in range(C):
+        mu[c] = acc[c] / N
+    acc2 = np.zeros(C, np.float64)
+    for n in range(N):
+        for c in range(C):
+            d = x[n, c] - mu[c]
+            acc2[c] += d * d
+    for c in range(C):
+        mean[c] = mu[c]
+        var[c] = acc2[c] / N
+
+
+@njit
+def _bn_forward_rows(out, xhat, x, mean, invstd, weight, bias):
+    # out: (N, C), xhat: (N, C), x: (N, C), mean/invstd/weight/bias: (C,)
+    N, C = x.shape
+    for n in range(N):
+        for c in range(C):
+            h = (x[n, c] - mean[c]) * invstd[c]
+            xhat[n, c] = h
+            out[n, c] = weight[c] * h + bias[c]
+
+
+@njit
+def _bn_sums_rows(sd, sdh, dout, xhat):
+    # sd/sdh: (C,) float64 zeroed (`weight[c] * 0` in _bn_backward is a float64 zero for either dtype);
+    # dout/xhat: (N, C); the sums of `_bn_backward` in the same order and types
+    N, C = dout.shape
+    for n in range(N):
+        for c in range(C):
+            # forward: out = weight * xhat + bias
+            sd[c] += dout[n, c]
+            sdh[c] += dout[n, c] * xhat[n, c]
+
+
+@njit
+def _bn_dx_rows(dx, dout, xhat, sd, sdh, invstd, weight, training):
+    # dx: (N, C) zeroed; dout/xhat: (N, C); sd/sdh: (C,) the float64 sums; invstd/weight: (C,)
+    N, C = dout.shape
+    M = N
+    for n in range(N):
+        for c in range(C):
+            g = weight[c] * invstd[c]
+            if training:
+                # forward: xhat = (x - mean(x)) * invstd(x), mean and biased var over the M values
+                dx[n, c] += g * (dout[n, c] - sd[c] / M - xhat[n, c] * (sdh[c] / M))
+            else:
+                # forward: xhat = (x - running_mean) * invstd(running_var)
+                dx[n, c] += g * dout[n, c]
+
+
 class BatchNormCache(NamedTuple):
-    xhat: np.ndarray  # (B, C, S) view-shaped normalised input
+    xhat: np.ndarray  # (N, C) for native rows, else the (B, C, S) view-shaped normalised input
     invstd: np.ndarray  # (C,)
     weight: np.ndarray  # (C,)
     shape: tuple  # x's shape
     training: bool
-    rows_transposed: bool  # rows (N, C) were run as the (1, C, N) transposed copy
+    rows: bool  # rows (N, C) run natively by the `_rows` kernels
 
 
-def _to_view(a, shape, rows_transposed):
-    """x-shaped a -> the (B, C, S) kernel view (a copy for transposed rows)."""
-    if rows_transposed:
-        return np.ascontiguousarray(a.T)[None]
+def _to_view(a, shape, rows):
+    """x-shaped a -> the kernels' layout: (N, C) for native rows, else the (B, C, S) view."""
+    a = np.ascontiguousarray(a)
+    if rows:
+        return a
     if len(shape) == 2:
-        return np.ascontiguousarray(a).reshape(shape[0], shape[1], 1)
-    return np.ascontiguousarray(a).reshape(shape[0], shape[1], shape[2] * shape[3])
-
-
-def _from_view(a3, shape, rows_transposed):
-    """The (B, C, S) kernel view -> an x-shaped C-contiguous array."""
-    if rows_transposed:
-        return np.ascontiguousarray(a3[0].T)
-    return a3.reshape(shape)
+        return a.reshape(shape[0], shape[1], 1)
+    return a.reshape(shape[0], shape[1], shape[2] * shape[3])
 
 
 def _check_running(name, r, c, dtype, writable):
@@ -132,16 +188,15 @@ def _check_running(name, r, c, dtype, writable):
     return r
 
 
-ROWS_TRANSPOSE_MIN = 4096
-"""Row batches of at least this many rows run as a transposed (1, C, N) copy: each channel's values
-are then contiguous (the per-channel loops stream memory instead of striding by C). The summation
-order over the rows is the same either way, so the results are bit-identical."""
+_ROWS_AS_VIEW = False
+"""Tests only: run rows (N, C) through the image kernels as the (N, C, 1) view (the reference layout
+that the native row kernels must reproduce bit for bit)."""
 
 
 def _batch_norm_view(x, weight, bias, running_mean, running_var, training, momentum, eps):
     shape = x.shape
-    rows_transposed = len(shape) == 2 and shape[0] >= ROWS_TRANSPOSE_MIN
-    x3 = _to_view(x, shape, rows_transposed)
+    rows = len(shape) == 2 and not _ROWS_AS_VIEW
+    x3 = _to_view(x, shape, rows)
     C = x3.shape[1]
     dt = x3.dtype
     weight = check_float("weight", weight, shape=(C,), dtype=dt)
@@ -152,13 +207,13 @@ def _batch_norm_view(x, weight, bias, running_mean, running_var, training, momen
     eps = check_scalar("eps", eps, low=0.0, low_inclusive=False)
     if not isinstance(training, (bool, np.bool_)):
         raise InputError(f"training: expected a bool, got {training!r}")
-    M = x3.shape[0] * x3.shape[2]
+    M = x3.shape[0] if rows else x3.shape[0] * x3.shape[2]
     if training:
         if M <= 1:
             raise InputError(f"x: training batch norm needs more than 1 value per channel, got shape {shape}")
         mean = np.empty(C, dtype=dt)
         var = np.empty(C, dtype=dt)
-        _bn_stats(mean, var, x3)
+        (_bn_stats_rows if rows else _bn_stats)(mean, var, x3)
         if not np.isfinite(var).all():  # finite x whose squared deviations overflow x's dtype
             c = int(np.argmin(np.isfinite(var)))
             raise InputError(f"x: the batch variance of channel {c} overflows {dt} (values too large)")
@@ -173,9 +228,8 @@ def _batch_norm_view(x, weight, bias, running_mean, running_var, training, momen
     invstd = (1.0 / np.sqrt(var + dt.type(eps))).astype(dt)
     out = np.empty(x3.shape, dtype=dt)
     xhat = np.empty(x3.shape, dtype=dt)
-    _bn_forward(out, xhat, x3, mean, invstd, weight, bias)
-    return _from_view(out, shape, rows_transposed), BatchNormCache(xhat, invstd, weight, shape, bool(training),
-                                                                  rows_transposed)
+    (_bn_forward_rows if rows else _bn_forward)(out, xhat, x3, mean, invstd, weight, bias)
+    return out.reshape(shape), BatchNormCache(xhat, invstd, weight, shape, bool(training), rows)
 
 
 def batch_norm(x: np.ndarray, weight: np.ndarray, bias: np.ndarray, running_mean: np.ndarray,
@@ -214,13 +268,21 @@ def batch_norm2d(x: np.ndarray, weight: np.ndarray, bias: np.ndarray, running_me
 def batch_norm_backward(dout: np.ndarray, cache: BatchNormCache):
     """(dx (x's shape), dweight (C,), dbias (C,)) for dout of x's shape; either mode, either form."""
     dout = check_float("dout", dout, shape=cache.shape, dtype=cache.xhat.dtype)
-    d3 = _to_view(dout, cache.shape, cache.rows_transposed)
+    d3 = _to_view(dout, cache.shape, cache.rows)
     C = cache.xhat.shape[1]
     dx = np.zeros(cache.xhat.shape, dtype=dout.dtype)
     dweight = np.zeros(C, dtype=dout.dtype)
     dbias = np.zeros(C, dtype=dout.dtype)
-    _bn_backward(dx, dweight, dbias, d3, cache.xhat, cache.invstd, cache.weight, cache.training)
-    return _from_view(dx, cache.shape, cache.rows_transposed), dweight, dbias
+    if cache.rows:
+        sd = np.zeros(C, np.float64)
+        sdh = np.zeros(C, np.float64)
+        _bn_sums_rows(sd, sdh, d3, cache.xhat)
+        dbias += sd  # rounded once, as `dbias[c] += sd` in _bn_backward
+        dweight += sdh
+        _bn_dx_rows(dx, d3, cache.xhat, sd, sdh, cache.invstd, cache.weight, cache.training)
+    else:
+        _bn_backward(dx, dweight, dbias, d3, cache.xhat, cache.invstd, cache.weight, cache.training)
+    return dx.reshape(cache.shape), dweight, dbias
 
 
 batch_norm2d_backward = batch_norm_backward

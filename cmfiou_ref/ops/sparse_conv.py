@@ -15,16 +15,20 @@ Shapes: features (V_in, Ci), weight (Co, kz, ky, kx, Ci) (2D: (Co, ky, kx, Ci)),
 that upstream checkpoints use; bias (Co,) or None (upstream convs are bias-free); out (V_out, Co).
 
 Algorithm and determinism: for each kernel offset t in ascending order, gather the input rows of its
-pairs into a contiguous block, GEMM it with W[:, t, :]^T in fixed chunks of 128 rows (numpy/OpenBLAS,
-which stays single-threaded at that size), and scatter-add the block into the output rows. Gather and
-scatter are serial numba kernels: memory-bound, and on the shared 2-core machine parallel launches
-between BLAS calls (and the numba workers spinning after them) cost more than they saved. Every output
-element receives its terms in the fixed order t = 0, 1, ..., K - 1, each term from a fixed chunking,
-so results do not depend on NUMBA_NUM_THREADS. The "subm" centre offset is the identity pairing, so
-its block is the input itself (no gather, no scatter). A reduction axis shorter than 16 (e.g. the 4 raw
-voxel channels of conv_input) runs one fused gather-multiply-scatter numba loop instead, where BLAS is
-slow. The backward runs the same loop with the transposed weights for dx, and sums dW[:, t, :] over the
-same chunks in order. `_naive` twins loop directly over output sites and kernel offsets, find the
+pairs into a contiguous block, GEMM the whole block with W[:, t, :]^T in one BLAS call (numpy's own
+OpenBLAS through `ops.dense._gemm_acc`; an earlier version ran fixed 128-row chunks, which kept
+OpenBLAS on one thread but reached ~9 GFLOP/s against its ~185), and scatter-add the block into the
+output rows. Gather and scatter are serial numba kernels (memory-bound; parallel launches between BLAS
+calls cost more than they saved on the shared 2-core machine). OpenBLAS splits a GEMM over its output
+rows / columns only, never over the reduction, so every output element receives its terms in the fixed
+order t = 0, 1, ..., K - 1, each term one dot product over ci, and results do not depend on
+NUMBA_NUM_THREADS or the BLAS thread count. The "subm" centre offset is the identity pairing, so its
+GEMM reads the input itself and accumulates straight into the output (beta = 1: the same two roundings
+as a product block added afterwards while Ci is within one OpenBLAS reduction block). A reduction
+axis shorter than 16 (e.g. the 4 raw voxel channels of conv_input) runs one fused
+gather-multiply-scatter numba loop instead, where BLAS is slow. The backward runs the same loop with
+the transposed weights for dx, and computes dW[:, t, :] as one GEMM over all pairs of offset t.
+`_naive` twins loop directly over output sites and kernel offsets, find the
 input site by linear search (no rulebook, no BLAS) and are compared with both fast paths in the tests.
 
 Edge rules: V_in = 0 or no pairs gives out = bias broadcast (zeros without bias); Ci or Co = 0 work;
@@ -39,6 +43,7 @@ import numpy as np
 
 from .._jit import njit
 from ..checks import InputError, check_float
+from .dense import _gemm_acc
 from .rulebook import Rulebook, _kernel_offset
 
 
@@ -90,21 +95,6 @@ def _gather_gemm_scatter(out, x, w_t, pair_x, pair_out, offset_start):
 # Below this reduction length OpenBLAS sgemm on (P_t, Ci) @ (Ci, Co) blocks is slower than the fused loop
 # (measured on this project's 2-core CI machine: Ci = 4 took ~30x longer through BLAS).
 _BLAS_MIN_REDUCTION = 16
-# GEMMs run on row chunks of this size: OpenBLAS then stays on one thread, which on a loaded 2-core
-# machine was 5-25x faster (median) than letting it split each offset's GEMM over 2 threads, and within
-# ~1.7x of the unchunked call on an idle one. The chunking is fixed, so results never depend on it.
-_BLAS_ROWS = 128
-
-
-def _chunked_matmul(a, b, out):
-    """out = a @ b as one numpy call over fixed 128-row chunks (each chunk one single-threaded GEMM)."""
-    # a: (n, Ci) contiguous, b: (Ci, Co), out: (n, Co) contiguous
-    n = a.shape[0]
-    m = n - n % _BLAS_ROWS
-    if m:
-        np.matmul(a[:m].reshape(-1, _BLAS_ROWS, a.shape[1]), b, out=out[:m].reshape(-1, _BLAS_ROWS, b.shape[1]))
-    if m < n:
-        np.matmul(a[m:], b, out=out[m:])
 
 
 def _offset_loop(out, x, w_t, pair_x, pair_out, offset_start, identity_offset):
@@ -124,12 +114,11 @@ def _offset_loop(out, x, w_t, pair_x, pair_out, offset_start, identity_offset):
         if n == 0:
             continue
         if t == identity_offset:  # every row pairs with itself: no gather, no scatter
-            _chunked_matmul(x, w_t[t], product[:n])
-            out += product[:n]
+            _gemm_acc(x, w_t[t], out, True)
             continue
         g = gathered[:n]
         _gather_rows(g, x, pair_x[s:e])
-        _chunked_matmul(g, w_t[t], product[:n])
+        _gemm_acc(g, w_t[t], product[:n], False)
         _scatter_add_rows(out, product[:n], pair_out[s:e])
 
 
@@ -313,12 +302,5 @@ def _weight_grad(dw, dout, x, rb: Rulebook, identity_offset):
             _gather_rows(gd[:n], dout, rb.pair_out[s:e])
             xs, ds = gx[:n], gd[:n]
         # forward: out[o, co] += W[co, t, ci] * x[i, ci]  =>  dW[co, t, ci] += dout[o, co] * x[i, ci]
-        # (summed over the pairs in fixed chunks of _BLAS_ROWS: one GEMM per chunk, chunk sums in order)
-        m = n - n % _BLAS_ROWS
-        acc = np.zeros((Co, Ci), x.dtype)
-        if m:
-            acc += np.matmul(ds[:m].reshape(-1, _BLAS_ROWS, Co).transpose(0, 2, 1),
-                             xs[:m].reshape(-1, _BLAS_ROWS, Ci)).sum(axis=0)
-        if m < n:
-            acc += ds[m:].T @ xs[m:]
-        dw[:, t, :] += acc
+        # (one GEMM over all pairs of t, written straight into dw's zeroed (Co, Ci) slice)
+        _gemm_acc(ds.T, xs, dw[:, t, :], False)
