@@ -29,6 +29,7 @@ builders need: grid_size_xyz, the sparse shape, the compressed height, the point
 
 from __future__ import annotations
 
+import abc
 import copy
 import difflib
 import math
@@ -102,9 +103,12 @@ class _Err:
         raise ConfigError(f"{where}{path or '<top level>'}: {msg}")
 
 
-class Node:
-    def check(self, v, path, err):  # pragma: no cover - interface
-        raise NotImplementedError
+class Node(abc.ABC):
+    """A schema node: `check(value, key_path, err)` returns the validated value or calls `err`."""
+
+    @abc.abstractmethod
+    def check(self, v, path, err):
+        ...
 
 
 class Bool(Node):

@@ -29,12 +29,13 @@ as loaded from the YAML config (`cfg["NUM_FILTERS"]`), already validated by `mod
 
 from __future__ import annotations
 
+import abc
 from typing import Any, Dict, Mapping, Tuple
 
 from ..checks import InputError
 
 
-class Stage:
+class Stage(abc.ABC):
     """Base class of one detector stage (see the module docstring)."""
 
     name: str = ""
@@ -54,8 +55,10 @@ class Stage:
         if got != want:
             raise AssertionError(f"{self.name}: wrote {sorted(got)}, declares {sorted(want)}")
 
-    def forward(self, inputs: Mapping[str, Any], training: bool):  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def forward(self, inputs: Mapping[str, Any], training: bool):
+        """(outputs, cache): exactly the keys in `writes`, from the keys in `reads`."""
 
-    def backward(self, d_outputs: Mapping[str, Any], cache):  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def backward(self, d_outputs: Mapping[str, Any], cache):
+        """Gradients of the read keys from gradients of (a subset of) the written keys."""

@@ -26,6 +26,7 @@ from ..envelope import BOUND_C, LIBM_ULPS, Env, concat, margin_ok
 from ..inputs import sin_cos, unit_rows
 from ..bound_models import envelope_bounds
 from ..registry import register
+from ...testing.bounds import unit_roundoff
 from .projection import env_affine, env_img_to_rect, env_rect_matrix, env_rect_to_lidar
 
 _WHY_PROJ = "ops.projection affine maps (BLAS R0 @ Tr, LAPACK inverse), first order"
@@ -133,7 +134,7 @@ def _bounds_complete(ins, outs, **_):
     if not (out > 0).all():
         raise ValueError("complete_depth input: every pixel must be filled (no 0 = empty output pixel)")
     g = 100.0 - out
-    u = 2.0 ** -24
+    u = unit_roundoff(np.float32)
     e = 11 * u * g + u * out
     margin_ok(g - 0.1, e, "complete_depth: blurred inverted depth vs the 0.1 validity threshold")
     return {"out/dense": (BOUND_C * e, {"model": "dot", "c": BOUND_C, "n": 11,
