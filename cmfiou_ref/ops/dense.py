@@ -904,7 +904,10 @@ def _gemm_acc(a, b, c, accumulate):
 
     Through numpy's OpenBLAS with beta = 1 when reachable (no temporary, no separate add pass), else
     matmul + add. Either way the GEMM's own summation order: the result depends on the machine's BLAS
-    kernel (within the dot-product bound), never on the thread count."""
+    kernel and OpenBLAS's own thread count (within the dot-product bound), never on the numba thread
+    count."""
+    if c.shape != (a.shape[0], b.shape[1]) or a.shape[1] != b.shape[0]:
+        raise ValueError(f"_gemm_acc: shapes {a.shape} @ {b.shape} -> {c.shape} do not match")
     if not _CBLAS:
         _CBLAS.append(_find_cblas())
     fns = _CBLAS[0]
