@@ -96,7 +96,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     cfg = load_config("tiny")
-    det = build_detector(cfg, seed=0)
+    det = build_detector(cfg, seed=0, to_stage="dense_head")
     batch = kitti_batch(cfg, args.data, args.frame) if args.data else synthetic_batch(cfg, seed=0, indices=(0,))
     pcr = derived(cfg)["point_cloud_range"]
     print(f"config tiny: range {pcr}, voxel {derived(cfg)['voxel_size']}, grid {derived(cfg)['grid_size']}")

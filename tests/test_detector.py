@@ -49,8 +49,8 @@ def _ours(det):
 @pytest.mark.parametrize("name", ["released", "paper", "tiny"])
 def test_module_list(name):
     det = build_detector(name, seed=0)
-    assert det.stage_names == list(STAGE_NAMES[:5])  # roi_head: the next issue
-    assert det.roi_head is None
+    assert det.stage_names == list(STAGE_NAMES)
+    assert det.roi_head is det.module_list[-1] and det.roi_head.name == "roi_head"
     for s in det.module_list:
         assert getattr(det, s.name) is s and s.reads and s.writes
     assert det.vfe.writes == ("voxel_features", "voxel_features_mm")
@@ -60,7 +60,7 @@ def test_module_list(name):
 
 
 def test_released_state_dict_equals_upstream():
-    ref = [k for k in _upstream_keys("released_cpviou.json") if k[0] == "global_step" or k[0].startswith(FIRST_STAGE)]
+    ref = [tuple(k) for k in _upstream_keys("released_cpviou.json")]
     ours = _ours(build_detector("released", seed=0, dtype=np.float32))
     # key for key, shape for shape, dtype for dtype, in upstream's order (buffers included)
     assert ours == ref
@@ -71,8 +71,9 @@ def test_released_state_dict_equals_upstream():
 
 
 def test_paper_and_tiny_state_dicts():
-    released = dict((n, s) for n, s, _ in _ours(build_detector("released", seed=0)))
-    paper = dict((n, s) for n, s, _ in _ours(build_detector("paper", seed=0)))
+    first = build_detector("released", seed=0, to_stage="dense_head")
+    released = dict((n, s) for n, s, _ in _ours(first))
+    paper = dict((n, s) for n, s, _ in _ours(build_detector("paper", seed=0, to_stage="dense_head")))
     assert set(paper) == set(released)
     differ = {n for n in paper if paper[n] != released[n]}
     # the paper's 9 point features (x y z u v r g b tag) change the two input convs only
@@ -111,7 +112,7 @@ def test_state_dict_round_trip_and_errors():
 
 def test_build_errors(tiny):
     with pytest.raises(InputError, match="to_stage"):
-        build_detector(tiny, to_stage="roi_head")
+        build_detector(tiny, to_stage="no_such_stage")
     with pytest.raises(InputError, match="dtype"):
         build_detector(tiny, dtype=np.float16)
     part = build_detector(tiny, to_stage="map_to_bev_module")
@@ -160,7 +161,7 @@ def test_synthetic_batch_keys(small_batch):
 
 
 def test_forward_backward_contract(tiny, small_batch):
-    det = build_detector(tiny, seed=0)
+    det = build_detector(tiny, seed=0, to_stage="dense_head")
     keep = {k: np.copy(v) for k, v in small_batch.items() if isinstance(v, np.ndarray)}
     out, runs = det.forward(small_batch, training=True)
     for k, v in keep.items():  # the batch is never mutated
@@ -195,7 +196,7 @@ def test_forward_backward_contract(tiny, small_batch):
 
 
 def test_one_stage_alone(tiny, small_batch):
-    det = build_detector(tiny, seed=3)
+    det = build_detector(tiny, seed=3, to_stage="dense_head")
     full, _ = det.forward(small_batch, training=False)
     alone, runs = det.forward({"spatial_features": full["spatial_features"]}, training=False,
                               from_stage="backbone_2d", to_stage="backbone_2d")
@@ -257,7 +258,7 @@ def _model_gradcheck(tiny, max_points, max_points_mm, n_projections, seed=0):
     sites the 1e-6 step reaches a kink (measured: one site at margin 2.6e-5 < 2 x reach 1.9e-5); 1e-7
     keeps them all while float64 rounding of the loss (~1e-14) stays far below the tolerance.
     """
-    det = build_detector(tiny, seed=seed, dtype=np.float64)
+    det = build_detector(tiny, seed=seed, dtype=np.float64, to_stage="dense_head")
     batch = synthetic_batch(tiny, seed=0, indices=(0,), training=True, max_points=max_points,
                             max_points_mm=max_points_mm)
     out, _ = det.forward(batch, True, rng=np.random.default_rng(7))
@@ -331,7 +332,7 @@ import numpy as np
 from cmfiou_ref.models import build_detector, load_config, synthetic_batch
 cfg = load_config("tiny")
 batch = synthetic_batch(cfg, seed=0, indices=(0,), training=True, max_points=500, max_points_mm=300)
-det = build_detector(cfg, seed=0)
+det = build_detector(cfg, seed=0, to_stage="dense_head")
 out, runs = det.forward(batch, True, rng=np.random.default_rng(1))
 loss, terms, d = det.get_training_loss(out, runs)
 g = det.backward(d, runs)

@@ -552,7 +552,7 @@ def test_first_stage_float64_matches_twin(xcheck):
 
     cfg = load_config("tiny")
     cfg["MODEL"]["BACKBONE_3D"]["LAYER_DISCARD"] = False
-    det = build_detector(cfg, seed=0, dtype=np.float64)
+    det = build_detector(cfg, seed=0, dtype=np.float64, to_stage="dense_head")
     _randomise_bn(det.params, "backbone_", np.random.default_rng(5))
     batch = synthetic_batch(cfg, seed=0, indices=(0,), training=True, max_points=6000, max_points_mm=6000)
     vfe_out, _ = det.forward(batch, training=True, to_stage="vfe")

@@ -111,7 +111,7 @@ def bench_stage1(ctx):
 
     name = "tiny" if ctx.quick else "paper"
     cfg = load_config(name)
-    det = build_detector(cfg, seed=0)
+    det = build_detector(cfg, seed=0, to_stage="dense_head")
     batch, what = _batch(cfg, ctx.quick)
     repeat = 2 if ctx.quick else ctx.repeat
     out, _ = det.forward(batch, training=False)

@@ -23,6 +23,10 @@ is given), local noise, world rotation / flip / scaling (data.augment); x/y rang
 sets and of the box centres; pseudo-point discard (training: `train_discard` "random" or "bins" (2
 bins); test: 10 distance bins); training: shuffle both point sets; voxelize both.
 
+The read / FOV crop / depth / pseudo-point steps are the shared frame pipeline below (`Frame`,
+`read_kitti_frame`, `frame_points`, `inference_points`), which cmfiou_ref.frames composes with the
+detector's `frame_sample` for detect, demo and the API: one implementation of each step.
+
 Randomness: frame i at epoch e draws from numpy.random.default_rng([seed, e, i]) (test-time discard
 included), so a dataset is reproducible and a frame does not depend on which frames came before.
 """
@@ -30,7 +34,8 @@ included), so a dataset is reproducible and a frame does not depend on which fra
 from __future__ import annotations
 
 import os
-from typing import Dict, List, Optional, Sequence
+from dataclasses import dataclass
+from typing import Dict, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -54,6 +59,106 @@ def label_boxes(labels: Sequence[kitti.KittiObject], calib, class_names=KITTI_CL
         cam.append([*o.location, o.l, o.h, o.w, o.rotation_y])
     cam = np.array(cam, dtype=np.float64).reshape(-1, 7)
     return boxes_camera_to_lidar(cam, calib), np.array(names, dtype=str).reshape(-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# the shared frame pipeline (model-free; cmfiou_ref.frames adds the detector's sample on top)
+
+
+@dataclass
+class Frame:
+    """One camera + LiDAR frame as read (or synthesized, or handed in as arrays).
+
+    points  (N, C >= 3) float32 LiDAR scan [x, y, z, intensity, ...], LiDAR frame, metres (full scan)
+    image   (H, W, 3) uint8 RGB image_2
+    calib   data.calib.Calibration
+    labels  list of data.kitti.KittiObject, or None when the frame has no label file
+    frame_id  str (six digits for KITTI trees)
+    depth_truth  (H, W) true depth in metres (synthetic frames), or None; for error reports only
+    source  a human-readable description (file tree, synthetic seed, arrays)
+    """
+
+    points: np.ndarray
+    image: np.ndarray
+    calib: object
+    labels: Optional[List[kitti.KittiObject]] = None
+    frame_id: str = "000000"
+    depth_truth: Optional[np.ndarray] = None
+    source: str = ""
+
+
+def read_kitti_frame(root, frame_id, split: str = "training") -> Frame:
+    """Frame `frame_id` of the KITTI tree root/<split>/{calib,image_2,velodyne,[label_2]}.
+
+    Raises KittiFormatError naming the file and line for a malformed file (a truncated .bin among them)
+    and FileNotFoundError naming a missing one; a missing label file means labels = None.
+    """
+    fid = f"{frame_id:06d}" if isinstance(frame_id, (int, np.integer)) else str(frame_id)
+    calib = read_calib(kitti.frame_path(root, "calib", fid, split))
+    image = kitti.read_image(kitti.frame_path(root, "image_2", fid, split))
+    scan = kitti.read_velodyne(kitti.frame_path(root, "velodyne", fid, split))
+    lp = kitti.frame_path(root, "label_2", fid, split)
+    labels = kitti.read_label(lp) if os.path.exists(lp) else None
+    return Frame(scan, image, calib, labels, fid, None, f"KITTI frame {fid} of {os.fspath(root)}")
+
+
+class FramePoints(NamedTuple):
+    """What the point pipeline makes of one frame (before any range crop or discard).
+
+    fov           (N1, C) the scan rows inside image_2 (depth >= 0): FOV_POINTS_ONLY
+    sparse_depth  (H, W) float32 nearest LiDAR depth per pixel (0 = none)
+    depth         (H, W) float32 dense depth the pseudo points come from (completed or given)
+    raw           (N1, 9) [x, y, z, 0, 0, 0, 0, 0, 2] raw points in our layout
+    pseudo        (N2, 9) [x, y, z, u, v, r, g, b, 1] pseudo points after the height cut and la_sampling2
+    """
+
+    fov: np.ndarray
+    sparse_depth: np.ndarray
+    depth: np.ndarray
+    raw: np.ndarray
+    pseudo: np.ndarray
+
+
+def frame_points(frame: Frame, depth: Optional[np.ndarray] = None) -> FramePoints:
+    """FOV crop -> sparse depth -> depth completion (data.depth_completion.complete_depth, IP-Basic
+    style; or the dense `depth` (H, W) metres given, e.g. a network's) -> pseudo points (every pixel
+    with depth, height cut, la_sampling2). Deterministic."""
+    shape = tuple(frame.image.shape[:2])
+    fov = fov_crop(frame.points, frame.calib, shape)
+    sparse = sparse_depth_map(fov, frame.calib, shape)
+    if depth is None:
+        dense = complete_depth(sparse)
+    else:
+        dense = np.asarray(depth)
+        if dense.shape != shape:
+            raise ValueError(f"depth: expected shape {shape} (the image's), got {dense.shape}")
+    pseudo = pseudo_points.la_sampling2(pseudo_points.height_cut(
+        pseudo_points.pseudo_points_from_depth(dense, frame.image, frame.calib)))
+    return FramePoints(fov, sparse, dense, pseudo_points.raw_points_features(fov),
+                       pseudo.astype(np.float32, copy=False))
+
+
+def inference_points(raw: np.ndarray, pseudo: np.ndarray, point_cloud_range, rng: np.random.Generator,
+                     discard_rate: float = pseudo_points.INPUT_DISCARD_RATE):
+    """(raw, pseudo) of a test-time frame: x / y range crop of both (range_mask), then the pseudo
+    points' distance-binned discard (10 bins, data.pseudo_points.bin_discard, from `rng`)."""
+    raw = raw[range_mask(raw, point_cloud_range)]
+    pseudo = pseudo[range_mask(pseudo, point_cloud_range)]
+    return raw, pseudo_points.bin_discard(pseudo, rng, bin_num=10, rate=discard_rate)
+
+
+def gt_boxes_from_labels(labels: Sequence[kitti.KittiObject], calib, class_names=KITTI_CLASSES,
+                         use_van: bool = True):
+    """(gt_boxes (M, 8) float32 [LiDAR box, class 1..n], names (M,)) of the labels kept for class_names."""
+    boxes, names = label_boxes(labels, calib, tuple(class_names), use_van)
+    return boxes_with_class(boxes, names, class_names), names
+
+
+def boxes_with_class(boxes: np.ndarray, names: np.ndarray, class_names=KITTI_CLASSES) -> np.ndarray:
+    """(M, 8) float32 [box, class] with class the 1-based index of each name in class_names."""
+    class_names = tuple(class_names)
+    cls = np.array([class_names.index(n) + 1 for n in names], dtype=np.float64).reshape(-1, 1)
+    return np.concatenate([np.asarray(boxes).reshape(-1, 7), cls], axis=1).astype(np.float32)
 
 
 class KittiDataset:
@@ -97,23 +202,23 @@ class KittiDataset:
     # ---- reading
     def load_frame(self, fid: str):
         """(raw scan (N, 4), image (H, W, 3), calib, labels or None)."""
-        calib = read_calib(self.path("calib", fid))
-        image = kitti.read_image(self.path("image_2", fid))
-        scan = kitti.read_velodyne(self.path("velodyne", fid))
-        lp = self.path("label_2", fid)
-        labels = kitti.read_label(lp) if os.path.exists(lp) else None
-        return scan, image, calib, labels
+        f = read_kitti_frame(self.root, fid, self.split)
+        return f.points, f.image, f.calib, f.labels
 
-    def _pseudo(self, fid, fov, image, calib):
-        shape = image.shape[:2]
+    def _points(self, frame: Frame):
+        """(fov scan, raw (N1, 9), pseudo (N2, 9)) of a frame from the dataset's pseudo_source."""
         src = self.pseudo_source
-        if src == "complete":
-            depth = complete_depth(sparse_depth_map(fov, calib, shape))
-        elif src == "depth_dense":
-            depth = read_depth_png(self.path("depth_dense", fid), expected_shape=shape)
         if src in ("complete", "depth_dense"):
-            return pseudo_points.la_sampling2(pseudo_points.height_cut(
-                pseudo_points.pseudo_points_from_depth(depth, image, calib)))
+            depth = None
+            if src == "depth_dense":
+                depth = read_depth_png(self.path("depth_dense", frame.frame_id), expected_shape=frame.image.shape[:2])
+            fp = frame_points(frame, depth)
+            return fp.fov, fp.raw, fp.pseudo
+        fov = fov_crop(frame.points, frame.calib, frame.image.shape[:2])
+        return fov, pseudo_points.raw_points_features(fov), self._file_pseudo(frame.frame_id, frame.calib)
+
+    def _file_pseudo(self, fid, calib):
+        src = self.pseudo_source
         if src == "sfd":
             return pseudo_points.read_sfd_pseudo(self.path("depth_pseudo_rgbseguv_twise", fid))
         a = pseudo_points.read_velodyne_depth(self.path("velodyne_depth", fid))
@@ -130,10 +235,10 @@ class KittiDataset:
     def __getitem__(self, index: int) -> Dict:
         fid = self.ids[index]
         rng = np.random.default_rng([self.seed, self.epoch, int(index)])
-        scan, image, calib, labels = self.load_frame(fid)
-        fov = fov_crop(scan, calib, image.shape[:2])
-        raw = pseudo_points.raw_points_features(fov)
-        pseudo = self._pseudo(fid, fov, image, calib).astype(np.float32, copy=False)
+        frame = read_kitti_frame(self.root, fid, self.split)
+        image, calib, labels = frame.image, frame.calib, frame.labels
+        _, raw, pseudo = self._points(frame)
+        pseudo = pseudo.astype(np.float32, copy=False)
         out: Dict = {"frame_id": fid, "calib": calib, "image_shape": np.array(image.shape[:2], dtype=np.int64)}
         boxes = names = None
         if labels is not None:
@@ -146,13 +251,14 @@ class KittiDataset:
                 raw, pseudo, boxes, names = augment.gt_sampling(raw, pseudo, boxes, names, self.database, rng)
             (raw, pseudo), boxes = augment.local_noise([raw, pseudo], boxes, rng)
             (raw, pseudo), boxes, params = augment.world_augment([raw, pseudo], boxes, rng)
-        raw = raw[range_mask(raw, self.point_cloud_range)]
-        pseudo = pseudo[range_mask(pseudo, self.point_cloud_range)]
+            raw = raw[range_mask(raw, self.point_cloud_range)]
+            pseudo = pseudo[range_mask(pseudo, self.point_cloud_range)]
+        else:
+            raw, pseudo = inference_points(raw, pseudo, self.point_cloud_range, rng, self.discard_rate)
         if boxes is not None:
             keep = boxes_range_mask(boxes, self.point_cloud_range)
             boxes, names = boxes[keep], names[keep]
-            cls = np.array([self.class_names.index(n) + 1 for n in names], dtype=np.float64).reshape(-1, 1)
-            out["gt_boxes"] = np.concatenate([boxes.reshape(-1, 7), cls], axis=1).astype(np.float32)
+            out["gt_boxes"] = boxes_with_class(boxes, names, self.class_names)
             out["gt_names"] = names
         if self.training:
             if self.train_discard == "random":
@@ -162,8 +268,6 @@ class KittiDataset:
             raw = raw[rng.permutation(raw.shape[0])]
             pseudo = pseudo[rng.permutation(pseudo.shape[0])]
             out["aug_param"] = np.array([params.rotation, float(params.flip), params.scale])
-        else:
-            pseudo = pseudo_points.bin_discard(pseudo, rng, bin_num=10, rate=self.discard_rate)
         out["points"] = np.ascontiguousarray(raw, dtype=np.float32)
         out["points_mm"] = np.ascontiguousarray(pseudo, dtype=np.float32)
         for suffix, pts in (("", out["points"]), ("_mm", out["points_mm"])):

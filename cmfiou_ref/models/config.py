@@ -360,7 +360,9 @@ _ROI_HEAD = Struct({
         "LOSS_WEIGHTS": Struct({"rcnn_cls_weight": _NONNEG, "rcnn_reg_weight": _NONNEG, "rcnn_corner_weight": _NONNEG,
                                 "rcnn_iou3d_weight": _NONNEG, "rcnn_iou_weight": _NONNEG,
                                 "code_weights": Seq(_NONNEG, 7), "rcnn_voxel_aux_weight": _NONNEG,
-                                "rcnn_point_aux_weight": _NONNEG})}),
+                                "rcnn_point_aux_weight": _NONNEG})},
+        # ours: the IoU branch's target metric (the paper's IoU / GIoU / DIoU / CIoU table); default iou
+        {"IOU_TARGET": Str(["iou", "giou", "diou", "ciou"])}),
 })
 
 _MODEL = Struct({
@@ -391,7 +393,7 @@ _MODEL = Struct({
     "POST_PROCESSING": Struct({
         "RECALL_THRESH_LIST": Seq(_PROB), "SCORE_THRESH": Float(), "IOU_THRESH": _PROB, "OUTPUT_RAW_SCORE": Bool(),
         "EVAL_METRIC": Str(["kitti"]), "USE_IOU_TO_RECTIFY_SCORE": Bool(), "IOU_RECTIFIER": Seq(_PROB),
-        "NMS_CONFIG": Struct(_NMS)}),
+        "NMS_CONFIG": Struct(_NMS, {"ADAPTIVE": Bool()})}),  # ADAPTIVE: ours (models.post_processing)
 })
 
 _OPTIMIZATION = Struct({

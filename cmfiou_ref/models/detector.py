@@ -10,11 +10,11 @@ and OpenPCDet's model_info_dict, exactly as OpenPCDet's Detector3DTemplate.build
     2                  map_to_bev_module   MODEL.MAP_TO_BEV         HeightCompression (models.map_to_bev)
     3                  backbone_2d         MODEL.BACKBONE_2D        BaseBEVBackbone (models.backbone2d)
     4                  dense_head          MODEL.DENSE_HEAD         AnchorHeadSingle (models.anchor_head)
-    (5                 roi_head            MODEL.ROI_HEAD           the next issue: not built yet)
+    5                  roi_head            MODEL.ROI_HEAD           CPVIOUHead (models.roi_head)
 
-The RoI head is not built yet: its config section is loaded and validated, its NMS_CONFIG drives the
-dense head's proposal layer (model_info["nms_config"], as upstream's roi_head.proposal_layer reads it),
-and the detector ends at the proposals (rois, roi_scores, roi_labels).
+The RoI head's NMS_CONFIG drives the dense head's proposal layer (model_info["nms_config"], as upstream's
+roi_head.proposal_layer reads it); `to_stage="dense_head"` builds the first stage only (proposals).
+Final boxes: models.post_processing.post_processing(cfg, out) on the forward's output.
 
 model_info (OpenPCDet's keys): num_rawpoint_features, num_point_features, grid_size (x, y, z),
 point_cloud_range, voxel_size, class_names, num_class, plus point_feature_columns / num_src_point_features
@@ -75,8 +75,10 @@ def _stage_class(name: str, cls_name: str):
         from . import backbone2d as mod
     elif name == "dense_head":
         from . import anchor_head as mod
+    elif name == "roi_head":
+        from . import roi_head as mod
     else:
-        raise InputError(f"{name}: not built yet (the RoI head is the next issue)")
+        raise InputError(f"{name}: no such stage (expected one of {STAGE_NAMES})")
     cls = getattr(mod, cls_name, None)
     if cls is None:
         raise InputError(f"MODEL.{_SECTIONS[name]}.NAME: no class {cls_name!r} in {mod.__name__}")
@@ -274,7 +276,7 @@ def build_detector(cfg, seed: int = 0, dtype=np.float32, *, to_stage: Optional[s
     params = Params()
     params.add("global_step", np.zeros(1, np.int64), trainable=False)
     info = _model_info(cfg)
-    names = [n for n in STAGE_NAMES if n != "roi_head"]
+    names = list(STAGE_NAMES)
     if to_stage is not None:
         if to_stage not in names:
             raise InputError(f"to_stage: expected one of {names}, got {to_stage!r}")
@@ -343,6 +345,60 @@ def make_batch(samples: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
     return collate(list(samples))
 
 
+def view_params(cfg) -> np.ndarray:
+    """(T, 3) [rotation, flip, scale] of the T = DATA_CONFIG.ROT_NUM test-time views (DATA_CONFIG.X_TRANS:
+    view t takes the t-th entry of world_rotation / world_flip / world_scaling; upstream_spec §1.5, where
+    view 0 is NOT the identity: rotation 0.3, scale 0.98 as released)."""
+    dc = cfg["DATA_CONFIG"]
+    T = int(dc["ROT_NUM"])
+    out = np.zeros((T, 3))
+    out[:, 2] = 1.0
+    keys = {"world_rotation": ("WORLD_ROT_ANGLE", 0), "world_flip": ("ALONG_AXIS_LIST", 1),
+            "world_scaling": ("WORLD_SCALE_RANGE", 2)}
+    for aug in dc["X_TRANS"]["AUG_CONFIG_LIST"]:
+        key, col = keys[aug["NAME"]]
+        out[:, col] = [float(v) for v in aug[key][:T]]
+    out[:, 1] = out[:, 1] != 0
+    return out
+
+
+def frame_view_samples(cfg, points: np.ndarray, points_mm: np.ndarray, calib=None,
+                       gt_boxes: Optional[np.ndarray] = None) -> List[Dict[str, Any]]:
+    """The T test-time views of one frame (view_params): each view's raw and pseudo points rotated, flipped
+    and scaled (data.augment.apply_world_points, the order upstream's X_TRANS applies), then frame_sample;
+    every sample carries its `transform_param` (3,) (the ResVC projection undoes it) and the frame's
+    untransformed gt_boxes (for evaluation and drawing)."""
+    from ..data.augment import WorldParams, apply_world_points
+    from ..data.calib import boxes_range_mask
+
+    pcr = _config.derived(cfg)["point_cloud_range"]
+    out = []
+    for p in view_params(cfg):
+        wp = WorldParams(float(p[0]), bool(p[1]), float(p[2]))
+        s = frame_sample(cfg, apply_world_points(np.asarray(points, np.float64), wp).astype(np.float32),
+                         apply_world_points(np.asarray(points_mm, np.float64), wp).astype(np.float32), calib)
+        if gt_boxes is not None:
+            g = np.asarray(gt_boxes, np.float32).reshape(-1, 8)
+            s["gt_boxes"] = g[boxes_range_mask(g[:, :7].astype(np.float64), pcr)]
+        s["transform_param"] = p.copy()
+        out.append(s)
+    return out
+
+
+def make_view_batch(frames: Sequence[Sequence[Mapping[str, Any]]]) -> Dict[str, Any]:
+    """Collate the views of B frames (frame_view_samples each) view-major: entry t * B + b is view t of
+    frame b, batch_size B * T, num_views T, transform_param (B * T, 3). The first stages run every view as
+    its own batch entry; the RoI head pools view i at iteration i (models.roi_head)."""
+    if not frames:
+        raise InputError("frames: expected at least one frame's views")
+    T = len(frames[0])
+    if any(len(f) != T for f in frames):
+        raise InputError(f"frames: every frame needs the same number of views ({T})")
+    batch = make_batch([frames[b][t] for t in range(T) for b in range(len(frames))])
+    batch["num_views"] = T
+    return batch
+
+
 def synthetic_batch(cfg, seed: int = 0, indices: Sequence[int] = (0,), training: bool = False,
                     max_points: Optional[int] = None, max_points_mm: Optional[int] = None,
                     rng: Optional[np.random.Generator] = None) -> Dict[str, Any]:
@@ -383,4 +439,5 @@ def synthetic_batch(cfg, seed: int = 0, indices: Sequence[int] = (0,), training:
     return make_batch(samples)
 
 
-__all__ = ["Detector", "StageRun", "STAGE_NAMES", "build_detector", "frame_sample", "make_batch", "synthetic_batch"]
+__all__ = ["Detector", "StageRun", "STAGE_NAMES", "build_detector", "frame_sample", "frame_view_samples", "make_batch",
+           "make_view_batch", "synthetic_batch", "view_params"]

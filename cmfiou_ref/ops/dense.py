@@ -118,7 +118,9 @@ def linear_backward(dout: np.ndarray, cache: LinearCache):
     d2 = dout.reshape(cache.x.shape[0], co)
     # forward: out[n, o] = sum_i x[n, i] * weight[o, i] + bias[o]
     dx = (d2 @ cache.weight).reshape(cache.lead_shape + (ci,))
-    dweight = d2.T @ cache.x
+    # (Ci, N) @ (N, Co), transposed: the long reduction over rows with the wider side as the GEMM's M
+    # (OpenBLAS ran d2.T @ x, M = Co = 12, N = 3e5 rows, 8x slower on an AVX2 machine; as conv1x1_backward)
+    dweight = np.ascontiguousarray((cache.x.T @ d2).T)
     dbias = d2.sum(axis=0) if cache.has_bias else None
     return dx, dweight, dbias
 

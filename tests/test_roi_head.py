@@ -1,0 +1,332 @@
+"""models.roi_head (CPVIOUHead): state_dict against upstream's, box helpers, PART sampling, the forward in
+eval and training mode, post-processing, test-time views, gradient checks of the head and of the whole
+detector (proposals held fixed, as upstream detaches them), determinism across thread counts."""
+
+import copy
+import json
+import os
+
+import numpy as np
+import pytest
+
+from cmfiou_ref.models import build_detector, load_config, synthetic_batch
+from cmfiou_ref.models.detector import frame_view_samples, make_view_batch, view_params
+from cmfiou_ref.models.post_processing import post_processing
+from cmfiou_ref.models.roi_head import (PAD_LOGIT, canonical_targets, decode_roi_boxes, decode_roi_boxes_backward,
+                                        part_grid, part_scores, part_scores_backward)
+from cmfiou_ref.testing import gradcheck
+from cmfiou_ref.testing.threads import assert_bit_identical_across_threads
+
+UPSTREAM = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "design", "upstream_state_dict")
+
+
+def _upstream_roi_keys(name):
+    path = os.path.join(UPSTREAM, name)
+    if not os.path.isfile(path):
+        pytest.skip(f"{path} not present (../shared/design is outside the repository)")
+    with open(path) as f:
+        return [(n, tuple(s), d) for n, s, d in json.load(f)["keys"] if n.startswith("roi_head.")]
+
+
+def _ours(det):
+    return [(n, tuple(v.shape), str(v.dtype)) for n, v in det.state_dict().items() if n.startswith("roi_head.")]
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = load_config("tiny")
+    cfg["MODEL"]["BACKBONE_3D"]["LAYER_DISCARD"] = False
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def eval_batch(tiny):
+    return synthetic_batch(tiny, seed=0, indices=(0,), training=False, max_points=1500, max_points_mm=1500)
+
+
+@pytest.fixture(scope="module")
+def train_batch(tiny):
+    return synthetic_batch(tiny, seed=0, indices=(0, 1), training=True, max_points=1200, max_points_mm=800)
+
+
+# ---------------------------------------------------------------------------------------------
+# state_dict
+
+
+def test_released_roi_head_keys_equal_upstream():
+    assert _ours(build_detector("released", seed=0)) == _upstream_roi_keys("released_cpviou.json")
+
+
+def test_paper_roi_head_keys_equal_upstream_all_on():
+    # paper: point pools and the IoU branch on, released widths (cpviou_all_on.json)
+    assert _ours(build_detector("paper", seed=0)) == _upstream_roi_keys("cpviou_all_on.json")
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+
+
+def test_canonical_targets_worked_example():
+    roi = np.array([[10.0, 5.0, -1.0, 4.0, 2.0, 1.5, np.pi / 2]])
+    gt = np.array([[10.0, 7.0, -0.5, 4.2, 1.8, 1.6, np.pi / 2 + np.pi + 0.1]])  # opposite heading
+    ct = canonical_targets(roi, gt)
+    # centre: (0, 2, 0.5) rotated by -pi/2 -> (2, 0, 0.5); heading pi + 0.1 flipped to 0.1
+    np.testing.assert_allclose(ct[0, :3], [2.0, 0.0, 0.5], atol=1e-12)
+    np.testing.assert_allclose(ct[0, 3:6], gt[0, 3:6])
+    assert ct[0, 6] == pytest.approx(0.1, abs=1e-12)
+
+
+def test_decode_roi_boxes_gradcheck():
+    rng = np.random.default_rng(0)
+    rois = np.concatenate([rng.uniform(-5, 5, (4, 3)), rng.uniform(1, 3, (4, 3)), rng.uniform(-3, 3, (4, 1))], 1)
+    reg = rng.normal(0, 0.3, (4, 7))
+    worst = gradcheck(lambda d: {"out": decode_roi_boxes(d["reg"], rois)[0]},
+                      lambda d, g: {"reg": decode_roi_boxes_backward(g["out"], decode_roi_boxes(d["reg"], rois)[1])},
+                      {"reg": reg}, ["reg"], mode="full")
+    assert worst < 1e-7
+    # the decoded centre is the roi's when the code is zero; the heading adds
+    out, _ = decode_roi_boxes(np.zeros((4, 7)), rois)
+    np.testing.assert_allclose(out, rois, atol=1e-12)
+
+
+def test_part_grid_worked_example():
+    # an axis-aligned 2 x 1 roi at (4, 0): corners of the 3 x 3 grid at x 3..5, y -0.5..0.5, stride 1,
+    # offsets (0, 2): pixel x = gx - 0.5, y = gy + 2 - 0.5
+    g = part_grid(np.array([[4.0, 0.0, 0.0, 2.0, 1.0, 1.0, 0.0]]), 3, (0.0, 2.0), 1.0)
+    assert g.shape == (1, 9, 2)
+    # point 0 = (x_idx 0, y_idx 0), point 1 = (0, 1): x slowest, as torch nonzero
+    np.testing.assert_allclose(g[0, 0], [3 - 0.5, -0.5 + 2 - 0.5])
+    np.testing.assert_allclose(g[0, 1], [3 - 0.5, 0 + 2 - 0.5])
+    np.testing.assert_allclose(g[0, 8], [5 - 0.5, 0.5 + 2 - 0.5])
+
+
+def test_part_scores_position_sensitive_and_gradcheck():
+    rng = np.random.default_rng(1)
+    parts = rng.normal(size=(2, 4, 6, 7))
+    rois = np.stack([np.array([[2.3, 0.4, 0, 1.7, 1.3, 1, 0.3], [3.1, -0.2, 0, 1.2, 1.9, 1, -0.4]])] * 2)
+    out, cache = part_scores(parts, rois, 2, (0.0, 3.0), 1.0)
+    # channel n at grid point n only
+    from cmfiou_ref.ops.interp import bilinear_sample
+    xy = part_grid(rois[1], 2, (0.0, 3.0), 1.0)
+    want = np.mean([bilinear_sample(parts[1, n:n + 1], xy[0, n:n + 1])[0][0, 0] for n in range(4)])
+    assert out[2] == pytest.approx(want, rel=1e-12)
+    worst = gradcheck(lambda d: {"out": part_scores(d["p"], rois, 2, (0.0, 3.0), 1.0)[0]},
+                      lambda d, g: {"p": part_scores_backward(g["out"], part_scores(d["p"], rois, 2, (0.0, 3.0),
+                                                                                     1.0)[1], 2, 2)},
+                      {"p": parts}, ["p"], mode="projection")
+    assert worst < 1e-7
+
+
+# ---------------------------------------------------------------------------------------------
+# forward
+
+
+def test_eval_forward_shapes_and_post_processing(tiny, eval_batch):
+    det = build_detector(tiny, seed=0)
+    out, runs = det.forward(eval_batch, training=False)
+    R = tiny["MODEL"]["ROI_HEAD"]["NMS_CONFIG"]["TEST"]["NMS_POST_MAXSIZE"]
+    assert out["batch_box_preds"].shape == (1, R, 7)
+    assert out["batch_cls_preds"].shape == (1, R, 1)
+    assert out["batch_iou_preds"].shape == (1, R, 1)
+    assert np.isfinite(out["batch_box_preds"]).all() and np.isfinite(out["batch_cls_preds"]).all()
+    runs[-1].cache  # noqa: B018  the head ran
+    det.roi_head.check_outputs(runs[-1].outputs)
+    assert len(det.roi_head.last_stage_outputs) == tiny["MODEL"]["ROI_HEAD"]["ROT_NUM"]
+    # padding rows of the proposal layer score PAD_LOGIT
+    pad = out["roi_labels"][0] == 0
+    assert np.all(out["batch_cls_preds"][0, pad, 0] == PAD_LOGIT)
+    # final boxes = mean over iterations of mean(main box, IoU-branch box)
+    st = det.roi_head.last_stage_outputs
+    preds = post_processing(det.cfg, out)
+    assert len(preds) == 1 and preds[0]["pred_boxes"].shape[1] == 7
+    assert set(np.unique(preds[0]["pred_labels"])) <= {1, 2, 3}
+    assert len(st[0]["rois"]) == R
+
+
+def _gt_rois(batch, R, seed=0):
+    """(rois (B, R, 7), roi_labels (B, R)): jittered copies of each sample's GT boxes (a trained RPN's
+    proposals: foreground rois for every head's regression loss) followed by random background boxes."""
+    rng = np.random.default_rng(seed)
+    gt = np.asarray(batch["gt_boxes"], np.float64)
+    B = gt.shape[0]
+    rois = np.zeros((B, R, 7))
+    labels = np.ones((B, R), np.int64)
+    for b in range(B):
+        g = gt[b][gt[b][:, 3:6].sum(axis=1) > 0]
+        k = 0
+        for _ in range(2):
+            for row in g:
+                if k < R // 2:
+                    rois[b, k] = row[:7] + np.r_[rng.uniform(-0.2, 0.2, 3), rng.uniform(-0.1, 0.1, 3),
+                                                 rng.uniform(-0.1, 0.1)]
+                    labels[b, k] = int(row[7])
+                    k += 1
+        n = R - k
+        rois[b, k:] = np.c_[rng.uniform(2, 20, n), rng.uniform(-10, 10, n), rng.uniform(-2, 0, n),
+                            rng.uniform(1, 4, (n, 3)), rng.uniform(-3, 3, n)]
+    return rois.astype(np.float32), labels
+
+
+def _forward_on_rois(det, batch, rois, labels, rng):
+    """The first stage, then the RoI head on the given rois (as a trained RPN would propose)."""
+    o1, r1 = det.forward(batch, True, rng=rng, to_stage="dense_head")
+    o1["rois"], o1["roi_labels"] = rois.astype(det.dtype), labels
+    o2, r2 = det.forward(o1, True, rng=rng, from_stage="roi_head")
+    return o2, r1 + r2
+
+
+def test_training_loss_terms_and_backward(tiny, train_batch):
+    det = build_detector(tiny, seed=0)
+    rois, labels = _gt_rois(train_batch, 64)
+    # untrained stage-0 boxes are far from the GT: give iterations 1, 2 GT-like rois too (foreground)
+    R1 = tiny["MODEL"]["ROI_HEAD"]["TARGET_CONFIG"]["STAGE0"]["ROI_PER_IMAGE"]
+    det.roi_head.frozen_rois = [None] + [(rois[:, :R1], labels[:, :R1])] * 2
+    out, runs = _forward_on_rois(det, train_batch, rois, labels, np.random.default_rng(3))
+    loss, terms, d = det.get_training_loss(out, runs)
+    assert np.isfinite(loss) and loss > 0
+    for k in ("rpn_loss", "rcnn_loss", "rcnn_loss_cls", "rcnn_loss_reg", "rcnn_loss_bb", "rcnn_loss_cls_og",
+              "rcnn_loss_reg_pg", "rcnn_loss_cls_op", "rcnn_loss_cls_pp", "rcnn_loss_iou"):
+        assert k in terms, k
+    assert terms["loss"] == pytest.approx(terms["rpn_loss"] + terms["rcnn_loss"], rel=1e-6)
+    det.zero_grad()
+    det.backward(d, runs)
+    for n in det.params.trainable_names():
+        if n.startswith("roi_head."):
+            g = det.params.grads[n]
+            assert np.isfinite(g).all(), n
+    # every RoI-head parameter gets a gradient except the IoU-free unused ones: none in paper/tiny
+    zero = [n for n in det.params.trainable_names() if n.startswith("roi_head.")
+            and not np.any(det.params.grads[n])]
+    assert not zero, zero[:5]
+
+
+def _scaled(d, s):
+    """A (nested dict of) gradient(s) times s."""
+    return {k: _scaled(v, s) for k, v in d.items()} if isinstance(d, dict) else d * s
+
+
+def _head_gradcheck(cfg, batch, n_projections=1):
+    """v^T J u of the whole detector's training loss (RPN + RCNN over T iterations + aux + IoU) w.r.t.
+    (voxel_features, voxel_features_mm, every parameter), float64, with the proposals and every
+    iteration's rois frozen at the unperturbed run's (upstream detaches them), the same Generator seed at
+    every evaluation (the same RoI samples and dropout masks)."""
+    det = build_detector(cfg, seed=0, dtype=np.float64)
+    rois, labels = _gt_rois(batch, 32)
+    fixed = {"rois": rois.astype(np.float64), "roi_labels": labels}
+    out0, runs0 = _forward_on_rois(det, batch, rois, labels, np.random.default_rng(7))
+    head = det.roi_head
+    B = batch["batch_size"]
+    head.frozen_rois = [None] + [(s["boxes"].reshape(B, -1, 7), s["roi_labels"].reshape(B, -1))
+                                 for s in head.last_stage_outputs[:-1]]
+    vf, vfm = out0["voxel_features"], out0["voxel_features_mm"]
+    names = det.params.trainable_names()
+    blocks = [vf, vfm] + [det.params[n] for n in names]
+    theta0 = np.concatenate([a.ravel() for a in blocks])
+    scale = np.concatenate([np.full(a.size, np.sqrt(np.mean(np.square(a))) or 0.1) for a in blocks])
+    bn_state = {n: det.params[n].copy() for n in det.params.buffer_names()}
+
+    def run(phi):
+        for n, v in bn_state.items():  # training BN updates running stats: start each run from the same
+            np.copyto(det.params[n], v)
+        th = theta0 + scale * phi
+        o = 0
+        vals = []
+        for a in blocks:
+            vals.append(th[o:o + a.size].reshape(a.shape))
+            o += a.size
+        for n, v in zip(names, vals[2:]):
+            np.copyto(det.params[n], v)
+        rng = np.random.default_rng(7)
+        b = dict(batch, voxel_features=vals[0], voxel_features_mm=vals[1])
+        o1, r1 = det.forward(b, True, rng=rng, from_stage="backbone_3d", to_stage="dense_head")
+        o1.update(fixed)
+        o2, r2 = det.forward(o1, True, rng=rng, from_stage="roi_head")
+        runs = r1 + r2
+        loss, _, d = det.get_training_loss(o2, runs)
+        return loss, d, runs
+
+    def fwd(inp):
+        return {"loss": np.array(run(inp["phi"])[0])}
+
+    def bwd(inp, dd):
+        det.zero_grad()
+        _, d, runs = run(inp["phi"])
+        s = float(dd["loss"])
+        g = det.backward(_scaled(d, s), runs)
+        parts = [g.get("voxel_features", np.zeros_like(vf)).ravel(),
+                 g.get("voxel_features_mm", np.zeros_like(vfm)).ravel()]
+        parts += [det.params.grads[n].ravel() for n in names]
+        return {"phi": scale * np.concatenate(parts)}
+
+    return gradcheck(fwd, bwd, {"phi": np.zeros_like(theta0)}, ["phi"], mode="projection", eps=1e-7,
+                     atol=1e-7, rtol=1e-6, n_projections=n_projections), theta0.size
+
+
+def test_model_gradcheck_tiny_full_detector(tiny):
+    cfg = copy.deepcopy(tiny)
+    cfg["MODEL"]["ROI_HEAD"]["DP_RATIO"] = 0.0  # dropout masks are fixed by the seed anyway; keep it simple
+    batch = synthetic_batch(cfg, seed=0, indices=(0,), training=True, max_points=500, max_points_mm=300)
+    worst, n = _head_gradcheck(cfg, batch)
+    assert n > 3e5 and worst < 1e-7
+
+
+# ---------------------------------------------------------------------------------------------
+# test-time views
+
+
+def test_view_params_released():
+    v = view_params(load_config("released"))
+    np.testing.assert_allclose(v, [[0.3, 0, 0.98], [0.3, 1, 1.02], [0.0, 1, 1.0]])
+
+
+def test_identity_views_equal_single_view(tiny):
+    """With identity view transforms, the view-batched run (each view its own batch entry) must give the
+    single-view run's boxes and scores: the multi-view plumbing (entries, rois per view, PART on view 0,
+    mapping back) changes nothing when the views are the same."""
+    from cmfiou_ref.data import pseudo_points, synthetic
+    from cmfiou_ref.models.detector import frame_sample, make_batch
+
+    cfg = copy.deepcopy(tiny)
+    for aug in cfg["DATA_CONFIG"]["X_TRANS"]["AUG_CONFIG_LIST"]:
+        key = [k for k in aug if k != "NAME"][0]
+        aug[key] = [1.0 if aug["NAME"] == "world_scaling" else 0.0] * 3
+    f = synthetic.generate_frame(0, 0)
+    raw, pseudo = pseudo_points.frame_points(f.points, f.depth, f.image, f.calib)
+    raw, pseudo = raw[::3], pseudo[::6]
+    det = build_detector(cfg, seed=0)
+    single = make_batch([frame_sample(cfg, raw, pseudo, f.calib)])
+    o1, _ = det.forward(single, False)
+    views = make_view_batch([frame_view_samples(cfg, raw, pseudo, f.calib)])
+    assert views["batch_size"] == 3 and views["num_views"] == 3
+    o3, _ = det.forward(views, False)
+    np.testing.assert_allclose(o3["batch_box_preds"], o1["batch_box_preds"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(o3["batch_cls_preds"], o1["batch_cls_preds"], rtol=1e-5, atol=1e-5)
+    assert len(post_processing(cfg, o3)) == 1
+
+
+def test_released_views_run(tiny):
+    from cmfiou_ref.data import pseudo_points, synthetic
+
+    f = synthetic.generate_frame(0, 1)
+    raw, pseudo = pseudo_points.frame_points(f.points, f.depth, f.image, f.calib)
+    det = build_detector(tiny, seed=0)
+    o, _ = det.forward(make_view_batch([frame_view_samples(tiny, raw[::3], pseudo[::6], f.calib)]), False)
+    assert o["batch_box_preds"].shape[0] == 1 and np.isfinite(o["batch_box_preds"]).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# determinism
+
+
+def test_bit_identical_across_threads(tiny, train_batch):
+    rois, labels = _gt_rois(train_batch, 64)
+
+    def run():
+        det = build_detector(tiny, seed=0)
+        out, runs = _forward_on_rois(det, train_batch, rois, labels, np.random.default_rng(5))
+        loss, _, d = det.get_training_loss(out, runs)
+        det.backward(d, runs)
+        return [out["batch_box_preds"], out["batch_cls_preds"], np.array(loss)] + \
+            [det.params.grads[n] for n in det.params.trainable_names() if n.startswith("roi_head.")]
+
+    assert_bit_identical_across_threads(run)
