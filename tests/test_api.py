@@ -16,6 +16,8 @@ from cmfiou_ref.detect import UntrainedWeightsWarning, config_dict
 from cmfiou_ref.eval.files import read_frame
 from cmfiou_ref.train.checkpoint import save_checkpoint
 
+from ._readme import readme_python_block
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -105,17 +107,8 @@ def test_from_checkpoint(model, tmp_path):
         api.Detector3D.from_checkpoint(tmp_path / "bare.npz")
 
 
-def _readme_snippet() -> str:
-    with open(os.path.join(ROOT, "README.md"), encoding="utf-8") as f:
-        text = f.read()
-    section = text.split("## Python API", 1)[1].split("\n## ", 1)[0]
-    blocks = re.findall(r"```python\n(.*?)```", section, flags=re.S)
-    assert len(blocks) == 1, "expected one python block in the Python API section"
-    return blocks[0]
-
-
 def test_readme_snippet_runs():
-    code = _readme_snippet()
+    code = readme_python_block("Python API")
     assert len(code.strip().splitlines()) == 5
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr

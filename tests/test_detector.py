@@ -15,6 +15,8 @@ from cmfiou_ref.nn.params import StateDictError
 from cmfiou_ref.ops import dense as D
 from cmfiou_ref.testing import gradcheck
 
+from ._model_gradcheck import DetectorDirections
+
 UPSTREAM = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "design", "upstream_state_dict")
 FIRST_STAGE = ("backbone_3d.", "backbone_2d.", "dense_head.")
 
@@ -263,38 +265,15 @@ def _model_gradcheck(tiny, max_points, max_points_mm, n_projections, seed=0):
                             max_points_mm=max_points_mm)
     out, _ = det.forward(batch, True, rng=np.random.default_rng(7))
     vf, vfm = out["voxel_features"], out["voxel_features_mm"]
-    names = det.params.trainable_names()
-    blocks = [vf, vfm] + [det.params[n] for n in names]
-    theta0 = np.concatenate([a.ravel() for a in blocks])
-    scale = np.concatenate([np.full(a.size, np.sqrt(np.mean(np.square(a))) or 0.1) for a in blocks])
 
-    def run(phi):
-        th = theta0 + scale * phi
-        o = 0
-        vals = []
-        for a in blocks:
-            vals.append(th[o:o + a.size].reshape(a.shape))
-            o += a.size
-        for n, v in zip(names, vals[2:]):
-            np.copyto(det.params[n], v)
-        b = dict(batch, voxel_features=vals[0], voxel_features_mm=vals[1])
+    def evaluate(vf_, vfm_):
+        b = dict(batch, voxel_features=vf_, voxel_features_mm=vfm_)
         # the layer-wise voxel discard draws from a fresh Generator: the same voxels at every evaluation
         o_, runs = det.forward(b, True, rng=np.random.default_rng(7), from_stage="backbone_3d")
         loss, _, d = det.get_training_loss(o_, runs)
         return loss, d, runs
 
-    def fwd(inp):
-        return {"loss": np.array(run(inp["phi"])[0])}
-
-    def bwd(inp, dd):
-        det.zero_grad()
-        _, d, runs = run(inp["phi"])
-        s = float(dd["loss"])
-        g = det.backward({k: v * s for k, v in d.items()}, runs)
-        parts = [g.get("voxel_features", np.zeros_like(vf)).ravel(),
-                 g.get("voxel_features_mm", np.zeros_like(vfm)).ravel()]
-        parts += [det.params.grads[n].ravel() for n in names]
-        return {"phi": scale * np.concatenate(parts)}
+    dirs = DetectorDirections(det, evaluate, vf, vfm, det.params.trainable_names())
 
     recorder = _ReluRecorder([det.backbone_3d.conv_input_pseudo] + list(det.backbone_3d.vir_convs))
 
@@ -302,14 +281,14 @@ def _model_gradcheck(tiny, max_points, max_points_mm, n_projections, seed=0):
         det.backbone_2d.fast = False  # the plain BEV path goes through ops.dense.relu (same math)
         try:
             with recorder:
-                run(inp["phi"])
+                dirs.loss_at(inp["phi"])
         finally:
             det.backbone_2d.fast = True
         return {f"relu{i}": p for i, p in enumerate(recorder.pre)}
 
-    worst = gradcheck(fwd, bwd, {"phi": np.zeros_like(theta0)}, ["phi"], mode="projection", eps=1e-7,
+    worst = gradcheck(dirs.fwd, dirs.bwd, dirs.start(), ["phi"], mode="projection", eps=1e-7,
                       atol=1e-7, rtol=1e-6, n_projections=n_projections, kinks=kinks)
-    return worst, theta0.size
+    return worst, dirs.theta0.size
 
 
 def test_model_gradcheck_tiny(tiny):

@@ -14,6 +14,7 @@ from cmfiou_ref.ops.roiaware_pool3d import roiaware_pool3d
 from cmfiou_ref.testing import gradcheck
 from cmfiou_ref.testing.kinks import max_gaps
 from cmfiou_ref.testing.threads import assert_bit_identical_across_threads
+from cmfiou_ref.testing.params import randomise_bn
 
 SD_DIR = os.path.join(os.path.dirname(__file__), os.pardir, os.pardir, "shared", "design", "upstream_state_dict")
 SCOPES = ("roi_head.cpconvs_layer.", "roi_head.roiaware_pool3d_layer.", "roi_head.cpconvs_layer_mm.",
@@ -30,17 +31,6 @@ def _build(section, mm, dtype=np.float64, seed=0, **kw):
     p = Params()
     pool = PointPool(section, CROP, p.scope("roi_head"), mm=mm, rng=np.random.default_rng(seed), dtype=dtype, **kw)
     return p, pool
-
-
-def _randomise_bn(p, rng):
-    # non-trivial BN parameters and running statistics, so eval mode is not an identity
-    for n in [n for n in p.names() if n.endswith(".running_mean")]:
-        bn = n[: -len(".running_mean")]
-        c = p[n].shape
-        p[bn + ".weight"][...] = rng.uniform(0.5, 1.5, c)
-        p[bn + ".bias"][...] = rng.uniform(-0.3, 0.3, c)
-        p[bn + ".running_mean"][...] = rng.uniform(-0.2, 0.2, c)
-        p[bn + ".running_var"][...] = rng.uniform(0.5, 2.0, c)
 
 
 def _scene(rng, B=2, Rb=2, n=60, dtype=np.float64):
@@ -253,7 +243,7 @@ def _linear_bn_ref(p, x, fc, bn, training, relu=True):
 def test_forward_matches_an_independent_reference(mm, training):
     rng = np.random.default_rng(5)
     p, pool = _build(SMALL, mm, seed=3, shared_fc=[4, 5], dp_ratio=0.0)
-    _randomise_bn(p, rng)
+    randomise_bn(p, rng)
     rois, pts = _scene(rng, B=2, Rb=2, n=80)
     y, cache = pool.forward(rois, pts, training, np.random.default_rng(0))
     crop = cache.crop
@@ -360,7 +350,7 @@ def test_no_points_at_all():
 def _gc_setup(mm, monkeypatch):
     rng = np.random.default_rng(21)
     p, pool = _build(SMALL, mm, seed=4, shared_fc=[4, 4], dp_ratio=0.25)
-    _randomise_bn(p, rng)
+    randomise_bn(p, rng)
     # 4 RoIs: a training-mode BatchNorm over 2 rows outputs +-1 whatever its input (no gradient upstream)
     rois, pts = _scene(rng, B=2, Rb=2, n=40)
     names = p.trainable_names()

@@ -18,6 +18,8 @@ from cmfiou_ref.testing import gradcheck
 from cmfiou_ref.testing.params import randomise_bn
 from cmfiou_ref.testing.threads import assert_bit_identical_across_threads
 
+from ._model_gradcheck import DetectorDirections
+
 UPSTREAM = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "design", "upstream_state_dict")
 
 
@@ -201,11 +203,6 @@ def test_training_loss_terms_and_backward(tiny, train_batch):
     assert not zero, zero[:5]
 
 
-def _scaled(d, s):
-    """A (nested dict of) gradient(s) times s."""
-    return {k: _scaled(v, s) for k, v in d.items()} if isinstance(d, dict) else d * s
-
-
 def _head_gradcheck(cfg, batch, n_projections=1, prefixes=None, eps=1e-7):
     """v^T J u of the whole detector's training loss (RPN + RCNN over T iterations + aux + IoU) w.r.t.
     (voxel_features, voxel_features_mm, every parameter), float64, with the proposals and every
@@ -222,48 +219,22 @@ def _head_gradcheck(cfg, batch, n_projections=1, prefixes=None, eps=1e-7):
                                  for s in head.last_stage_outputs[:-1]]
     vf, vfm = out0["voxel_features"], out0["voxel_features_mm"]
     names = [n for n in det.params.trainable_names() if prefixes is None or n.startswith(tuple(prefixes))]
-    blocks = [vf, vfm] + [det.params[n] for n in names]
-    theta0 = np.concatenate([a.ravel() for a in blocks])
-    scale = np.concatenate([np.full(a.size, np.sqrt(np.mean(np.square(a))) or 0.1) for a in blocks])
-    if prefixes is not None:  # only the named parameters move
-        scale[:vf.size + vfm.size] = 0.0
     bn_state = {n: det.params[n].copy() for n in det.params.buffer_names()}
 
-    def run(phi):
+    def evaluate(vf_, vfm_):
         for n, v in bn_state.items():  # training BN updates running stats: start each run from the same
             np.copyto(det.params[n], v)
-        th = theta0 + scale * phi
-        o = 0
-        vals = []
-        for a in blocks:
-            vals.append(th[o:o + a.size].reshape(a.shape))
-            o += a.size
-        for n, v in zip(names, vals[2:]):
-            np.copyto(det.params[n], v)
         rng = np.random.default_rng(7)
-        b = dict(batch, voxel_features=vals[0], voxel_features_mm=vals[1])
+        b = dict(batch, voxel_features=vf_, voxel_features_mm=vfm_)
         o1, r1 = det.forward(b, True, rng=rng, from_stage="backbone_3d", to_stage="dense_head")
         o1.update(fixed)
         o2, r2 = det.forward(o1, True, rng=rng, from_stage="roi_head")
-        runs = r1 + r2
-        loss, _, d = det.get_training_loss(o2, runs)
-        return loss, d, runs
+        loss, _, d = det.get_training_loss(o2, r1 + r2)
+        return loss, d, r1 + r2
 
-    def fwd(inp):
-        return {"loss": np.array(run(inp["phi"])[0])}
-
-    def bwd(inp, dd):
-        det.zero_grad()
-        _, d, runs = run(inp["phi"])
-        s = float(dd["loss"])
-        g = det.backward(_scaled(d, s), runs)
-        parts = [g.get("voxel_features", np.zeros_like(vf)).ravel(),
-                 g.get("voxel_features_mm", np.zeros_like(vfm)).ravel()]
-        parts += [det.params.grads[n].ravel() for n in names]
-        return {"phi": scale * np.concatenate(parts)}
-
-    return gradcheck(fwd, bwd, {"phi": np.zeros_like(theta0)}, ["phi"], mode="projection", eps=eps,
-                     atol=1e-7, rtol=1e-6, n_projections=n_projections), theta0.size
+    dirs = DetectorDirections(det, evaluate, vf, vfm, names, move_features=prefixes is None)
+    return gradcheck(dirs.fwd, dirs.bwd, dirs.start(), ["phi"], mode="projection", eps=eps,
+                     atol=1e-7, rtol=1e-6, n_projections=n_projections), dirs.theta0.size
 
 
 def test_model_gradcheck_tiny_full_detector(tiny):

@@ -23,22 +23,15 @@ import os
 import numpy as np
 
 from .registry import bench, record
-from .stage1 import _REPO, _batch, _median, _peak_memory
+from .stage1 import _batch, _median, _peak_memory, import_twin
 
 
 def _head_twin(cfg, det):
     """The torch RoIHeadTwin with det's weights, or None when torch / the twin cannot be imported."""
-    try:
-        import sys
-
-        import torch  # noqa: F401
-
-        if _REPO not in sys.path and os.path.isfile(os.path.join(_REPO, "validation", "twin", "__init__.py")):
-            sys.path.append(_REPO)
-        from validation.twin.roi_head import RoIHeadTwin
-    except Exception:  # noqa: BLE001 - any import failure means "no reference"
+    got = import_twin("roi_head", "RoIHeadTwin")
+    if got is None:
         return None
-    twin = RoIHeadTwin(cfg["MODEL"]["ROI_HEAD"], det.model_info).float()
+    twin = got[0](cfg["MODEL"]["ROI_HEAD"], det.model_info).float()
     twin.load_numpy(det.state_dict())
     twin.eval()
     return twin

@@ -64,17 +64,30 @@ def _batch(cfg, quick):
     return collate([ds[0]]), "KITTI 000000 (FOV, built-in depth completion, test-time discard)"
 
 
-def _twin(cfg, det):
-    """(torch, twin module with det's weights, spconv_threads) or None when torch / spconv / the twin are absent."""
+def import_twin(module: str, *names):
+    """The objects `names` of validation.twin.<module> (the checkout's validation/, importing torch), or None
+    when torch, spconv or the twin cannot be imported (the bench then reports no reference)."""
     try:
+        import importlib
+
         import torch  # noqa: F401
 
         if _REPO not in sys.path and os.path.isfile(os.path.join(_REPO, "validation", "twin", "__init__.py")):
             sys.path.append(_REPO)
-        from validation.twin import Stage1Twin
-        from validation.twin._torch import spconv_threads
+        mod = importlib.import_module(f"validation.twin.{module}")
+        return tuple(getattr(mod, n) for n in names)
     except Exception:  # noqa: BLE001 - any import failure means "no reference"
         return None
+
+
+def _twin(cfg, det):
+    """(torch, twin module with det's weights, spconv_threads) or None when torch / spconv / the twin are absent."""
+    got, threads = import_twin("stage1", "Stage1Twin"), import_twin("_torch", "spconv_threads")
+    if got is None or threads is None:
+        return None
+    import torch
+
+    Stage1Twin, spconv_threads = got[0], threads[0]
     twin = Stage1Twin(cfg["MODEL"], det.model_info).float()
     twin.load_numpy(det.state_dict())
     twin.eval()

@@ -220,8 +220,7 @@ MODEL:
                 'code_weights': [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
             }
 
-    # The RoI head is built by the next issue: its section is here (and validated), but
-    # build_detector builds no roi_head stage yet. NMS_CONFIG is read by the first stage's proposal layer.
+    # The RoI head (models.roi_head.CPVIOUHead). NMS_CONFIG is read by the first stage's proposal layer.
     ROI_HEAD:
         NAME: CPVIOUHead
         CLASS_AGNOSTIC: True

@@ -9,7 +9,7 @@
 #     at stride 8 is 16 x 16 (1.6 m cells);
 #   - 16 channels in the 3D backbone (NUM_BEV_FEATURES = 16 * 2 = 32), 16 / 32 in the BEV backbone,
 #     one S2D basic block per level, one conv per BEV block;
-#   - RoI head (next issue) scaled alike: 32-wide FCs, 3^3 / 2^3 grids, 32 RoIs per image.
+#   - RoI head scaled alike: 32-wide FCs, 3^3 / 2^3 grids, 32 RoIs per image.
 _BASE_CONFIG_: paper.yaml
 
 DATA_CONFIG:

@@ -652,7 +652,7 @@ def _check_consistency(cfg, err):
     if not (0.0 <= dh["DIR_LIMIT_OFFSET"] <= 1.0):
         err("MODEL.DENSE_HEAD.DIR_LIMIT_OFFSET", "expected a value in [0, 1]")
 
-    # RoI head section (the next issue builds the head; its section is validated now)
+    # RoI head section (models.roi_head)
     rh = m["ROI_HEAD"]
     if rh["PART"]["IN_CHANNEL"] != c2d:
         err("MODEL.ROI_HEAD.PART.IN_CHANNEL", f"the BEV backbone outputs sum(NUM_UPSAMPLE_FILTERS) = {c2d} "

@@ -34,8 +34,8 @@ training) and merges the new dict it returns; `from_stage` / `to_stage` run a sl
 porter runs `backbone_2d` on its own `spatial_features`). `backward` walks the stages that ran in
 reverse, giving each the accumulated gradients of the keys it wrote and summing what it returns into
 the gradients of the keys it read (arrays add; dicts of per-level gradients add name by name).
-`get_training_loss` sums the losses of the stages with a `get_loss` (the dense head now, the RoI head
-next) and returns every term by name, plus "loss".
+`get_training_loss` sums the losses of the stages with a `get_loss` (the dense head's RPN loss and the RoI
+head's RCNN loss) and returns every term by name, plus "loss".
 
 Frame-to-batch (`frame_sample`, `make_batch`, `synthetic_batch`): points in our layout (N, 9)
 [x y z u v r g b tag] (data.pseudo_points) -> the config's range crop (x / y, data.calib.range_mask) and

@@ -93,7 +93,11 @@ class Linear:
 
 
 class BatchNorm:
-    """BatchNorm1d / BatchNorm2d on rows (N, C) (see the module docstring)."""
+    """BatchNorm1d / BatchNorm2d on rows (N, C) (see the module docstring). `_norm` / `_norm_backward` are
+    the op pair applied (nn.sparse_layers.BatchNorm1d swaps in the sparse tensors' pair)."""
+
+    _norm = staticmethod(batch_norm)
+    _norm_backward = staticmethod(batch_norm_backward)
 
     def __init__(self, scope: Scope, leaf: str, c: int, *, eps: float = BN_EPS, momentum: float = BN_MOMENTUM,
                  dtype=np.float32):
@@ -107,14 +111,14 @@ class BatchNorm:
         self.eps, self.momentum = float(eps), float(momentum)
 
     def forward(self, x, training: bool, rng=None):
-        y, cache = batch_norm(x, self.weight, self.bias, self.running_mean, self.running_var,
+        y, cache = self._norm(x, self.weight, self.bias, self.running_mean, self.running_var,
                               training=bool(training), momentum=self.momentum, eps=self.eps)
         if training:
             self.num_batches_tracked[...] += 1
         return y, cache
 
     def backward(self, dy, cache):
-        dx, dw, db = batch_norm_backward(dy, cache)
+        dx, dw, db = self._norm_backward(dy, cache)
         self.params.accumulate_grad(self.w_name, dw)
         self.params.accumulate_grad(self.b_name, db)
         return dx

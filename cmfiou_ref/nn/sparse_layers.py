@@ -37,6 +37,7 @@ from ..ops import sparse_conv as _sc
 from ..ops.rulebook import as_tuple
 from . import init
 from . import sparse as nsp
+from .dense_layers import BatchNorm
 from .params import Scope
 
 BN_EPS = 1e-3
@@ -105,32 +106,16 @@ class SparseConv:
         return dx
 
 
-class BatchNorm1d:
-    """BatchNorm1d over the rows of a sparse tensor (upstream eps 1e-3, momentum 0.01)."""
+class BatchNorm1d(BatchNorm):
+    """BatchNorm1d over the rows of a sparse tensor (upstream eps 1e-3, momentum 0.01): the parameters,
+    running statistics and protocol of nn.dense_layers.BatchNorm, on the tensor's features."""
+
+    _norm = staticmethod(nsp.batch_norm)
+    _norm_backward = staticmethod(nsp.batch_norm_backward)
 
     def __init__(self, scope: Scope, leaf: str, num_features: int, *, dtype=np.float32,
                  eps: float = BN_EPS, momentum: float = BN_MOMENTUM):
-        scope.batchnorm(leaf, int(num_features), dtype=dtype)
-        s = scope.scope(leaf)
-        self.params = scope.params
-        self.w_name, self.b_name = s.name("weight"), s.name("bias")
-        self.weight, self.bias = s["weight"], s["bias"]
-        self.running_mean, self.running_var = s["running_mean"], s["running_var"]
-        self.num_batches_tracked = s["num_batches_tracked"]
-        self.eps, self.momentum = float(eps), float(momentum)
-
-    def forward(self, x: nsp.SparseTensor, training: bool):
-        y, cache = nsp.batch_norm(x, self.weight, self.bias, self.running_mean, self.running_var,
-                                  training=bool(training), momentum=self.momentum, eps=self.eps)
-        if training:
-            self.num_batches_tracked[...] += 1
-        return y, cache
-
-    def backward(self, dy: np.ndarray, cache) -> np.ndarray:
-        dx, dw, db = nsp.batch_norm_backward(dy, cache)
-        self.params.accumulate_grad(self.w_name, dw)
-        self.params.accumulate_grad(self.b_name, db)
-        return dx
+        super().__init__(scope, leaf, num_features, eps=eps, momentum=momentum, dtype=dtype)
 
 
 class _BlockCache(NamedTuple):
