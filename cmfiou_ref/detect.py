@@ -62,7 +62,7 @@ from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from .checks import InputError, check_scalar
+from .checks import InputError, check_generator, check_scalar
 
 UNTRAINED_WARNING = ("the detector runs with UNTRAINED weights (the config's seeded initial weights): its boxes "
                      "are not meaningful. Give trained weights with a checkpoint (--ckpt / ckpt=...)")
@@ -287,10 +287,16 @@ def post_process(det, out: Mapping[str, Any], score_thresh: Optional[float] = No
     return results
 
 
-def detect_frame(det, sample, *, score_thresh: Optional[float] = None) -> Dict[str, np.ndarray]:
+def detect_frame(det, sample, *, score_thresh: Optional[float] = None,
+                 rng: Optional[np.random.Generator] = None) -> Dict[str, np.ndarray]:
     """Final boxes of one frame sample (frames.frame_to_sample / models.frame_sample's dict), or of one
     frame's list of test-time views (frames.frame_to_sample(..., views=True), batched by
     models.detector.make_view_batch).
+
+    `rng` goes to Detector.forward: the RoI head's point-aware pooling draws at test time too (its
+    small-RoI sampling, as upstream), from its own persistent Generator when given none, so without
+    `rng` a frame's boxes depend on the frames the detector ran before (last-bit differences); a
+    per-frame Generator makes them a function of the frame alone.
 
     Returns {pred_boxes (K, 7) float32 LiDAR [x, y, z, dx, dy, dz, heading], pred_scores (K,) float32,
     pred_labels (K,) int64 in 1..num_class, pred_names (K,) str}, in descending score order.
@@ -306,15 +312,17 @@ def detect_frame(det, sample, *, score_thresh: Optional[float] = None) -> Dict[s
                          f"got {type(sample).__name__}")
     if score_thresh is not None:  # checked before the forward, not after it
         check_scalar("score_thresh", score_thresh, low=0.0, high=1.0)
+    if rng is not None:
+        check_generator("rng", rng)
     if batch is None:
         from .models.detector import make_view_batch
 
         if "roi_head" not in det.stage_names:  # the dense head alone would leave each view in its own frame
             raise InputError("sample: test-time views need the RoI head (it maps every view back to the frame); "
                              "this detector ends at the dense head")
-        out, _ = det.forward(make_view_batch([list(sample)]), training=False)
+        out, _ = det.forward(make_view_batch([list(sample)]), training=False, rng=rng)
     else:
-        out, _ = det.forward(make_batch(batch), training=False)
+        out, _ = det.forward(make_batch(batch), training=False, rng=rng)
     pred = post_process(det, out, score_thresh)[0]
     names = list(det.cfg["CLASS_NAMES"])
     pred["pred_names"] = np.array([names[int(i) - 1] for i in pred["pred_labels"]], dtype=str).reshape(-1)

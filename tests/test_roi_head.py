@@ -328,3 +328,15 @@ def test_bit_identical_across_threads(tiny, train_batch):
             [det.params.grads[n] for n in det.params.trainable_names() if n.startswith("roi_head.")]
 
     assert_bit_identical_across_threads(run)
+
+
+def test_eval_forward_does_not_depend_on_history(tiny, eval_batch):
+    """A test-time forward without an rng draws from a fresh stream (TEST_SEED): the boxes of a frame are the
+    same whatever ran before (the point pool's small-set draws are random at test time)."""
+    det = build_detector(tiny, seed=0)
+    first, _ = det.forward(eval_batch, training=False)
+    other = synthetic_batch(tiny, seed=1, indices=(0,), training=False, max_points=900, max_points_mm=900)
+    det.forward(other, training=False)
+    again, _ = det.forward(eval_batch, training=False)
+    for k in ("batch_box_preds", "batch_cls_preds", "batch_iou_preds"):
+        np.testing.assert_array_equal(again[k], first[k])

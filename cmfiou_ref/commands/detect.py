@@ -85,6 +85,29 @@ class DetectJob:
         """Reuse a detector already loaded (by the driver, for the serial executor)."""
         self._det = det
 
+    def load_frame(self, fid: str):
+        """Frame `fid`: synthesized (no --data; digit ids) or read from the KITTI tree."""
+        from .. import frames
+
+        if self.data is None:
+            if not fid.isdigit():
+                raise ValueError(f"synthetic frame ids are digits, got {fid!r}")
+            return frames.synthetic_frame(self.seed, int(fid))
+        return frames.read_kitti_frame(self.data, fid, self.split)
+
+    def predict(self, fid: str, frame, points):
+        """(sample, pred) of a frame from its FramePoints `points`: frames.frame_to_sample (test-time
+        discard from frames.frame_rng(seed, fid); the ROT_NUM views with --views) -> detect_frame,
+        whose RoI-head draws continue on that Generator: a frame's boxes then depend on the frame
+        alone, not on the frames its process ran before (the same files for every executor)."""
+        from .. import frames
+        from ..detect import detect_frame
+
+        det = self.detector()
+        rng = frames.frame_rng(self.seed, fid)
+        sample = frames.frame_to_sample(det.cfg, frame, rng, points=points, views=self.views)
+        return sample, detect_frame(det, sample, score_thresh=self.score_thresh, rng=rng)
+
     def outputs(self, fid: str) -> list:
         out = [os.path.join("data", f"{fid}.txt"), os.path.join("vis", f"{fid}_bev.png"),
                os.path.join("vis", f"{fid}_image.png")]
@@ -102,24 +125,17 @@ class DetectJob:
         return paths + ([label] if os.path.exists(label) else [])  # absolute: they live outside --out
 
     def __call__(self, fid: str) -> dict:
-        from .. import frames, viz
+        from .. import viz
         from ..data import kitti
         from ..data.calib import range_mask
         from ..data.dataset import frame_points
-        from ..detect import detect_frame, write_kitti_result
+        from ..detect import write_kitti_result
         from ..models.config import derived
 
-        det = self.detector()
-        cfg = det.cfg
-        if self.data is None:
-            if not fid.isdigit():
-                raise ValueError(f"synthetic frame ids are digits, got {fid!r}")
-            frame = frames.synthetic_frame(self.seed, int(fid))
-        else:
-            frame = frames.read_kitti_frame(self.data, fid, self.split)
+        cfg = self.detector().cfg
+        frame = self.load_frame(fid)
         fp = frame_points(frame)
-        sample = frames.frame_to_sample(cfg, frame, frames.frame_rng(self.seed, fid), points=fp, views=self.views)
-        pred = detect_frame(det, sample, score_thresh=self.score_thresh)
+        sample, pred = self.predict(fid, frame, fp)
         gt = (sample[0] if self.views else sample).get("gt_boxes")  # the frame's boxes (untransformed in every view)
         pcr = derived(cfg)["point_cloud_range"]
         res = 0.1 if max(pcr[3] - pcr[0], pcr[4] - pcr[1]) > 40.0 else 0.05  # ~ 500 to 800 px a side
@@ -138,9 +154,8 @@ class DetectJob:
                 "max_score": max(scores) if scores else None}
 
 
-def add_arguments(p):
-    from .. import executor
-
+def add_frame_arguments(p):
+    """--data, --split | --frames, --synthetic, --seed (the frames; `frame_ids` reads them)."""
     p.add_argument("--data", default=None, help="KITTI folder holding training/ (default: synthetic frames)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--split", default=None, metavar="NAME",
@@ -151,6 +166,10 @@ def add_arguments(p):
                    help="without --data: N synthetic frames (default 2)")
     p.add_argument("--seed", type=int, default=0,
                    help="synthetic scene stream and test-time discard seed (default 0)")
+
+
+def add_model_arguments(p):
+    """--cfg, --ckpt, --weights-seed, --score-thresh, --views (the detector; `load_weights` reads them)."""
     p.add_argument("--cfg", default="tiny", help="config name (tiny, paper, released) or YAML path (default tiny)")
     p.add_argument("--ckpt", default=None,
                    help="weights: a cmfiou-ref .npz checkpoint or an upstream .pth (default: the config's "
@@ -162,56 +181,73 @@ def add_arguments(p):
     p.add_argument("--views", action="store_true",
                    help="run the config's ROT_NUM test-time views (DATA_CONFIG.X_TRANS, upstream's test-time "
                         "augmentation; about ROT_NUM times the work)")
+
+
+def add_arguments(p):
+    from .. import executor
+
+    add_frame_arguments(p)
+    add_model_arguments(p)
     p.add_argument("--out", default="detect_out", help="output folder (default ./detect_out)")
     executor.add_arguments(p)
 
 
-def _frame_ids(args) -> list:
+def frame_ids(args, command: str = NAME) -> list:
+    """The frame ids of the add_frame_arguments flags (module docstring); errors start with `command`."""
     from ..data import kitti
 
     if args.data is None:
         if args.split or args.frames:
-            raise ValueError("detect: --split / --frames need --data (synthetic frames: --synthetic N)")
+            raise ValueError(f"{command}: --split / --frames need --data (synthetic frames: --synthetic N)")
         n = 2 if args.synthetic is None else args.synthetic
         if n < 1:
-            raise ValueError(f"detect: --synthetic must be >= 1, got {n}")
+            raise ValueError(f"{command}: --synthetic must be >= 1, got {n}")
         return [f"{i:06d}" for i in range(n)]
     if args.synthetic is not None:
-        raise ValueError("detect: --synthetic is for runs without --data")
+        raise ValueError(f"{command}: --synthetic is for runs without --data")
     if not os.path.isdir(os.path.join(args.data, "training")):
-        raise FileNotFoundError(f"detect: {os.path.join(args.data, 'training')}: no such folder "
+        raise FileNotFoundError(f"{command}: {os.path.join(args.data, 'training')}: no such folder "
                                 "(--data is the folder holding training/)")
     if args.frames:
         ids = [s.strip() for s in args.frames.split(",") if s.strip()]
         if not ids:
-            raise ValueError(f"detect: --frames: no frame ids in {args.frames!r}")
+            raise ValueError(f"{command}: --frames: no frame ids in {args.frames!r}")
         return ids
     split = os.path.join(args.data, "ImageSets", f"{args.split or 'val'}.txt")
     if args.split or os.path.exists(split):
         return kitti.read_split(split)  # FileNotFoundError names a missing --split file
     vdir = os.path.join(args.data, "training", "velodyne")
     if not os.path.isdir(vdir):
-        raise FileNotFoundError(f"detect: {vdir}: no such folder")
+        raise FileNotFoundError(f"{command}: {vdir}: no such folder")
     return sorted(f[:-4] for f in os.listdir(vdir) if f.endswith(".bin"))
+
+
+def load_weights(args, command: str = NAME):
+    """(det, cfg_arg, ckpt) of the add_model_arguments flags: --score-thresh checked, the detector
+    loaded and verified (before anything is written: a bad checkpoint leaves --out untouched), and
+    the untrained-weights warning printed on stderr when its weights are untrained."""
+    from ..detect import UNTRAINED_WARNING, load_detector, weights_info
+    from ..models.config import CONFIG_NAMES
+
+    if args.score_thresh is not None and not 0.0 <= args.score_thresh <= 1.0:
+        raise ValueError(f"{command}: --score-thresh must be in [0, 1], got {args.score_thresh}")
+    cfg_arg = args.cfg if args.cfg in CONFIG_NAMES else os.path.abspath(args.cfg)
+    ckpt = os.path.abspath(args.ckpt) if args.ckpt else None
+    det = load_detector(cfg_arg, ckpt, seed=args.weights_seed)
+    if not weights_info(det).trained:
+        what = "no --ckpt given" if ckpt is None else f"{ckpt} records no training (epoch 0, iteration 0)"
+        print(f"cmfiou-ref {command}: WARNING: {what}: {UNTRAINED_WARNING}", file=sys.stderr, flush=True)
+    return det, cfg_arg, ckpt
 
 
 def run(args) -> int:
     from .. import executor
     from ..data import kitti
-    from ..detect import UNTRAINED_WARNING, config_name, load_detector, weights_info
-    from ..models.config import CONFIG_NAMES
+    from ..detect import config_name, weights_info
 
-    ids = _frame_ids(args)
-    if args.score_thresh is not None and not 0.0 <= args.score_thresh <= 1.0:
-        raise ValueError(f"detect: --score-thresh must be in [0, 1], got {args.score_thresh}")
-    cfg_arg = args.cfg if args.cfg in CONFIG_NAMES else os.path.abspath(args.cfg)
-    ckpt = os.path.abspath(args.ckpt) if args.ckpt else None
-    # load (and verify) the weights before anything is written: a bad checkpoint leaves --out untouched
-    det = load_detector(cfg_arg, ckpt, seed=args.weights_seed)
+    ids = frame_ids(args)
+    det, cfg_arg, ckpt = load_weights(args)
     w = weights_info(det)
-    if not w.trained:
-        what = "no --ckpt given" if ckpt is None else f"{ckpt} records no training (epoch 0, iteration 0)"
-        print(f"cmfiou-ref detect: WARNING: {what}: {UNTRAINED_WARNING}", file=sys.stderr, flush=True)
     job = DetectJob(root=os.path.abspath(args.out), cfg=cfg_arg, ckpt=ckpt,
                     data=os.path.abspath(args.data) if args.data else None, seed=args.seed,
                     weights_seed=args.weights_seed, score_thresh=args.score_thresh, views=args.views)

@@ -74,7 +74,8 @@ PART_BN_EPS = 1e-3
 PART_BN_MOMENTUM = 0.01
 IOU_BETA = 1.0  # F.smooth_l1_loss's default beta (the IoU loss)
 PAD_ROI = (1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0)  # stands in for the proposal layer's zero rows
-PAD_LOGIT = -30.0  # their final logit: sigmoid ~ 1e-13, below any score threshold
+PAD_LOGIT = -30.0
+TEST_SEED = 0  # the Generator seed of a test-time forward given no rng  # their final logit: sigmoid ~ 1e-13, below any score threshold
 
 
 # ------------------------------------------------------------------------------------------------
@@ -466,7 +467,11 @@ class CPVIOUHead(Stage):
 
     # ---- forward -------------------------------------------------------------------------------
     def forward(self, inputs: Mapping[str, Any], training: bool, rng: Optional[np.random.Generator] = None):
-        rng = self.own_rng if rng is None else check_generator("rng", rng)
+        if rng is None:
+            # training: the head's own stream; test: a fresh stream per call, so a frame's boxes do not depend on
+            # what ran before (the point pool's small-set draws are random at test time too, as upstream)
+            rng = self.own_rng if training else np.random.default_rng(TEST_SEED)
+        rng = check_generator("rng", rng)
         dt = self.dtype
         n_views = int(inputs.get("num_views", 1) or 1) if not training else 1
         B_all = int(inputs["batch_size"])
