@@ -22,3 +22,15 @@ def xcheck(request):
         yield rec
     finally:
         rec.flush()
+
+
+@pytest.fixture
+def torch_one_thread():
+    """torch at 1 thread for the test (spconv's only correct CPU setting; also keeps the twin's float sums in
+    one order), restored afterwards. Modules use it with pytestmark = pytest.mark.usefixtures(...)."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

@@ -71,6 +71,8 @@ import time
 import numpy as np
 import pytest
 
+from cmfiou_ref.testing.params import randomise_bn
+
 from validation._refs import require
 
 REFERENCE = "torch"
@@ -91,12 +93,7 @@ F32_MODEL = ("float32: |o32 - t32| <= c (|o32 - o64| + |t32 - t64|) + float64 bo
              "(triangle inequality, exact given the float64 check)")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")  # validation/conftest.py
 
 
 def _kitti_batch(cfg):
@@ -113,17 +110,11 @@ def _kitti_batch(cfg):
 def _perturb(params, rng):
     """Every BN layer (the entries with running statistics) off its defaults; the RoI head's last
     regression layers x 0.1 (small refinement steps: the later iterations' rois still hold points)."""
-    prefixes = [n[:-len("running_mean")] for n in params.names() if n.endswith(".running_mean")]
-    for p in prefixes:
-        c = params[p + "running_mean"].shape
-        params[p + "running_mean"][...] = 0.1 * rng.standard_normal(c)
-        params[p + "running_var"][...] = 0.5 + rng.random(c)
-        params[p + "weight"][...] = 0.5 + rng.random(c)
-        params[p + "bias"][...] = 0.1 * rng.standard_normal(c)
+    randomise_bn(params, rng)
     for name in params.names():
         if name.startswith(("roi_head.reg_layers.", "roi_head.sampling_reg_layers.")) and ".7." in name:
             params[name][...] *= 0.1
-    assert len(prefixes) > 50
+    assert sum(n.endswith(".running_mean") for n in params.names()) > 50
 
 
 def _twin_roi(twin, first, rois, strides, batch, draws):

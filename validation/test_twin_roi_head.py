@@ -42,6 +42,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cmfiou_ref.testing.params import randomise_bn
+
 from validation._refs import require
 
 REFERENCE = "torch"
@@ -52,7 +54,8 @@ pytest.importorskip("cmfiou_ref.models.roi_head",
                     reason="cmfiou_ref.models.roi_head (our CPVIOUHead, models.build_detector's 'roi_head' stage) "
                            "is not there yet")
 
-from validation.twin.roi_head import PREFIX, RoIHeadTwin  # noqa: E402  (after the skip rules)
+from validation.twin.detector import our_point_draws  # noqa: E402  (after the skip rules)
+from validation.twin.roi_head import PREFIX, RoIHeadTwin  # noqa: E402
 
 OUT_MODEL = "float64, rtol 1e-10, atol 1e-10 x max|twin| of the array (entries that cancel have no relative accuracy)"
 GRAD_MODEL = ("float64, rtol 1e-9, atol 1e-9 x max|twin| of the gradient array (summation-order error ~ n u "
@@ -62,31 +65,8 @@ STAGE_KEYS = ("rois", "rcnn_cls", "rcnn_reg", "boxes", "iou")  # last_stage_outp
 
 def _randomise_roi_head_bn(params, rng):
     """The RoI head's BN layers (the entries with running statistics) off their defaults."""
-    prefixes = [n[:-len("running_mean")] for n in params.names()
-                if n.startswith(PREFIX) and n.endswith(".running_mean")]
-    for p in prefixes:
-        c = params[p + "running_mean"].shape
-        params[p + "running_mean"][...] = 0.1 * rng.standard_normal(c)
-        params[p + "running_var"][...] = 0.5 + rng.random(c)
-        params[p + "weight"][...] = 0.5 + rng.random(c)
-        params[p + "bias"][...] = 0.1 * rng.standard_normal(c)
-    assert len(prefixes) > 50
-
-
-def _our_point_draws(cache, T):
-    """{(iteration, global roi): (picks as positions among the roi's crop points, the roi's point count)}
-    of our raw point pool (PostPointNet sampling), read from our head's cache."""
-    draws = {}
-    for i in range(T):
-        pc = cache.iters[i].point
-        sel, gcache = pc.path[0], pc.path[1]
-        roi_index = np.asarray(pc.crop.roi_index)
-        for row, g in zip(np.asarray(gcache.idx), np.asarray(sel)):
-            members = np.flatnonzero(roi_index == g)
-            pos = np.searchsorted(members, row)
-            assert np.array_equal(members[pos], row), "our picks are not the roi's own points"
-            draws[(i, int(g))] = (pos, members.size)
-    return draws
+    randomise_bn(params, rng, PREFIX)
+    assert sum(n.startswith(PREFIX) and n.endswith(".running_mean") for n in params.names()) > 50
 
 
 def _sparse_leaves(d):
@@ -135,7 +115,7 @@ def run():
     inputs.update(leaves)
     sf = torch.tensor(np.asarray(out["spatial_features_2d"], np.float64), requires_grad=True)
     inputs["spatial_features_2d"] = sf
-    draws = _our_point_draws(cache, T)
+    draws = our_point_draws(cache, T)
 
     def replay(n, num_points, iteration, roi):
         pick, count = draws[(iteration, roi)]

@@ -38,12 +38,7 @@ UPSTREAM_INFO = {"voxel_size": [0.05] * 3, "point_cloud_range": [0, -40, -3, 70.
                  "backbone_channels": {lv: 64 for lv in LEVELS}, "num_bev_features": 256}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")  # validation/conftest.py
 
 
 def _cfg(name):

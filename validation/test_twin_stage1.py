@@ -49,12 +49,7 @@ SHARED = os.path.join(REPO, os.pardir, "shared")
 UPSTREAM_JSON = os.path.join(SHARED, "design", "upstream_state_dict", "released_cpviou.json")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")  # validation/conftest.py
 
 
 def _released_cfg():

@@ -55,3 +55,21 @@ def backward(loss) -> None:
 setup()
 
 __all__ = ["torch", "spconv", "setup", "spconv_threads", "backward"]
+
+
+def copy_state(module, theirs, prefix: str = "") -> None:
+    """Copy a name -> ndarray dict into `module`'s state, strictly: every module key present in `theirs`
+    (names without `prefix`), none extra; shapes must match; floats cast to the module's dtype. Errors name
+    the key with `prefix`."""
+    import numpy as np
+
+    own = module.state_dict()
+    missing, extra = sorted(set(own) - set(theirs)), sorted(set(theirs) - set(own))
+    if missing or extra:
+        raise KeyError(f"state_dict mismatch: missing {missing[:10]}, unexpected {extra[:10]}")
+    with torch.no_grad():
+        for k, t in own.items():
+            v = np.asarray(theirs[k])
+            if tuple(v.shape) != tuple(t.shape):
+                raise ValueError(f"{prefix}{k}: shape {v.shape}, twin {tuple(t.shape)}")
+            t.copy_(torch.as_tensor(v.astype(np.float64) if t.is_floating_point() else v))

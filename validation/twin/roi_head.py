@@ -93,7 +93,7 @@ from typing import Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
-from ._torch import torch
+from ._torch import copy_state, torch
 
 nn = torch.nn
 F = torch.nn.functional
@@ -881,17 +881,7 @@ class RoIHeadTwin(nn.Module):
     def load_numpy(self, sd: Mapping[str, np.ndarray], prefix: str = PREFIX) -> None:
         """Copy the `prefix` entries of a name -> ndarray dict (ours: detector.state_dict()) into the twin,
         strictly (every twin key present, no other `prefix` key), floats cast to the twin's dtype."""
-        own = self.state_dict()
-        theirs = {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
-        missing, extra = sorted(set(own) - set(theirs)), sorted(set(theirs) - set(own))
-        if missing or extra:
-            raise KeyError(f"state_dict mismatch: missing {missing[:10]}, unexpected {extra[:10]}")
-        with torch.no_grad():
-            for k, t in own.items():
-                v = np.asarray(theirs[k])
-                if tuple(v.shape) != tuple(t.shape):
-                    raise ValueError(f"{prefix}{k}: shape {v.shape}, twin {tuple(t.shape)}")
-                t.copy_(torch.as_tensor(v.astype(np.float64) if t.is_floating_point() else v))
+        copy_state(self, {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}, prefix)
 
     def numpy_grads(self, prefix: str = PREFIX) -> Dict[str, np.ndarray]:
         """Parameter gradients by `prefix` + name (zeros where autograd left none)."""

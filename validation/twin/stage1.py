@@ -17,7 +17,7 @@ from typing import Dict, Mapping
 
 import numpy as np
 
-from ._torch import torch
+from ._torch import copy_state, torch
 from .backbone3d import VCEConv8x
 from .bev import BaseBEVBackbone, height_compression
 from .head import AnchorHeadSingle
@@ -79,18 +79,7 @@ class Stage1Twin(nn.Module):
 
     def load_numpy(self, sd: Mapping[str, np.ndarray], modules=MODULES) -> None:
         """Copy the entries of `sd` for `modules` (strict: every twin key present, no extra key)."""
-        own = self.state_dict()
-        theirs = {k: v for k, v in sd.items() if k.split(".", 1)[0] in modules}
-        missing = sorted(set(own) - set(theirs))
-        extra = sorted(set(theirs) - set(own))
-        if missing or extra:
-            raise KeyError(f"state_dict mismatch: missing {missing[:10]}, unexpected {extra[:10]}")
-        with torch.no_grad():
-            for k, t in own.items():
-                v = np.asarray(theirs[k])
-                if tuple(v.shape) != tuple(t.shape):
-                    raise ValueError(f"{k}: shape {v.shape}, twin {tuple(t.shape)}")
-                t.copy_(torch.as_tensor(v.astype(np.float64) if t.is_floating_point() else v))
+        copy_state(self, {k: v for k, v in sd.items() if k.split(".", 1)[0] in modules})
 
     def numpy_grads(self) -> Dict[str, np.ndarray]:
         return {k: (p.grad.detach().numpy().copy() if p.grad is not None else np.zeros(tuple(p.shape)))
