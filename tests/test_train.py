@@ -73,15 +73,22 @@ def _tc(cfg, out, **kw):
 
 @pytest.fixture(scope="module")
 def reference(small_cfg, tmp_path_factory):
-    """The uninterrupted run, in this process."""
+    """The uninterrupted run, through the command in a fresh process with the same environment as the killed
+    and resumed runs: exact resume is promised for the same environment, and this pytest process may have
+    been changed by earlier tests (e.g. the BLAS thread count, which changes BLAS sums; measured: after
+    tests/test_executor.py an in-process run differed from a subprocess run in the last bits)."""
     out = tmp_path_factory.mktemp("ref") / "run"
-    r = loop.train(_tc(small_cfg, out))
-    assert r.finished and r.iteration == STEPS and r.steps_run == STEPS
-    return str(out), r
+    p = _cli(small_cfg, out)
+    assert p.returncode == 0, p.stderr
+    assert f"finished: iteration {STEPS} of {STEPS}" in p.stdout
+    return str(out), p
+
+
+_ENV0 = dict(os.environ)  # at collection, before any test ran (tests may change os.environ)
 
 
 def _cli(cfg, out, kill=None, resume=False):
-    env = dict(os.environ)
+    env = dict(_ENV0)
     env.pop(loop.KILL_ENV, None)
     if kill:
         env[loop.KILL_ENV] = kill
