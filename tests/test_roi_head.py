@@ -340,3 +340,16 @@ def test_eval_forward_does_not_depend_on_history(tiny, eval_batch):
     again, _ = det.forward(eval_batch, training=False)
     for k in ("batch_box_preds", "batch_cls_preds", "batch_iou_preds"):
         np.testing.assert_array_equal(again[k], first[k])
+
+
+def test_refined_boxes_with_underflowing_sizes_still_refine(tiny, eval_batch):
+    """A size code far below zero decodes to a zero size (exp underflow in float32); the next iteration
+    takes that box as its roi (anchor), so its sizes are held at MIN_ROI_SIZE instead of failing."""
+    from cmfiou_ref.models.roi_head import MIN_ROI_SIZE
+
+    det = build_detector(tiny, seed=0)
+    det.roi_head.reg_layers[0].layers[-1].bias[3:6] = -200.0  # iteration 0: every box collapses to size 0
+    out, _ = det.forward(eval_batch, training=False)
+    st = det.roi_head.last_stage_outputs
+    assert np.all(st[0]["boxes"][:, 3:6] == 0)
+    assert np.all(st[1]["rois"][:, 3:6] >= MIN_ROI_SIZE) and np.isfinite(out["batch_box_preds"]).all()

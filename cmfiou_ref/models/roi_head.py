@@ -75,7 +75,8 @@ PART_BN_MOMENTUM = 0.01
 IOU_BETA = 1.0  # F.smooth_l1_loss's default beta (the IoU loss)
 PAD_ROI = (1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0)  # stands in for the proposal layer's zero rows
 PAD_LOGIT = -30.0
-TEST_SEED = 0  # the Generator seed of a test-time forward given no rng  # their final logit: sigmoid ~ 1e-13, below any score threshold
+TEST_SEED = 0  # the Generator seed of a test-time forward given no rng
+MIN_ROI_SIZE = 1e-3  # metres: the smallest dx, dy, dz of a refined box used as the next iteration's roi  # their final logit: sigmoid ~ 1e-13, below any score threshold
 
 
 # ------------------------------------------------------------------------------------------------
@@ -590,7 +591,10 @@ class CPVIOUHead(Stage):
                 rcnn_preds[f"rcnn_reg_sampling{i}"] = iou_c["reg_raw"]
             iters.append(_IterCache(cur_rois, view, (gc, f3_rows), (gcm, f3m_rows), fc_og, fc_pg, pcache, pcache_mm,
                                     cc, rc, aux_c, pc, bc, iou_c, tgt))
-            cur_rois = np.ascontiguousarray(boxes.reshape(B, R, 7))  # detached: the next iteration's rois
+            cur_rois = boxes.reshape(B, R, 7).copy()  # detached: the next iteration's rois (a copy: see below)
+            # a size code far below zero decodes to exp(code) * size = 0 in float32 (underflow); as the next
+            # iteration's anchor such a box would divide by zero, so its sizes are held at MIN_ROI_SIZE
+            np.maximum(cur_rois[..., 3:6], MIN_ROI_SIZE, out=cur_rois[..., 3:6])
             if self.frozen_rois is not None and i + 1 < self.T:
                 fr = self.frozen_rois[i + 1]
                 if isinstance(fr, tuple):  # (rois, labels)
