@@ -22,16 +22,8 @@ Weights (`load_detector`):
   with the file's path; nothing is returned half-loaded.
 
 Detection (`detect_frame`): make_batch([sample]) -> Detector.forward(training=False) ->
-models.post_processing.post_processing (score threshold, rotated NMS, per-class labels). Until the RoI
-head exists the detector ends at the dense head, and its predictions are post-processed as OpenPCDet
-does for a one-stage detector, with three adaptations documented here (they switch off by
-themselves once `roi_head` is in module_list):
-  * only the anchors the anchor mask keeps (`anchor_mask`) are candidates (masked anchors are never
-    proposed either);
-  * the class label is each anchor's argmax class (the dense head's `roi_labels` / `has_class_labels`
-    describe its proposals, not the anchors);
-  * POST_PROCESSING.USE_IOU_TO_RECTIFY_SCORE is treated as False (the balanced score needs the RoI
-    head's IoU branch, which does not exist yet).
+models.post_processing.post_processing (score threshold, the balanced score, rotated NMS, labels); a
+detector built to_stage="dense_head" is post-processed there as a one-stage detector (its docstring).
 `score_thresh` overrides POST_PROCESSING.SCORE_THRESH for one call (0 keeps every box NMS keeps: a
 way to look at an untrained detector's top boxes).
 
@@ -252,39 +244,12 @@ def warn_if_untrained(det, stacklevel: int = 2) -> bool:
 # detecting
 
 
-def _post_processing_cfg(cfg, overrides: Mapping[str, Any]):
-    """cfg with POST_PROCESSING keys replaced (shallow copies along the path; cfg itself untouched)."""
-    if not overrides:
-        return cfg
-    out = dict(cfg)
-    out["MODEL"] = dict(cfg["MODEL"])
-    out["MODEL"]["POST_PROCESSING"] = {**cfg["MODEL"]["POST_PROCESSING"], **overrides}
-    return out
-
-
 def post_process(det, out: Mapping[str, Any], score_thresh: Optional[float] = None) -> List[Dict[str, np.ndarray]]:
-    """models.post_processing.post_processing on a forward's output, with the first-stage adaptations
-    of the module docstring while the detector has no roi_head. One dict per sample."""
+    """models.post_processing.post_processing on a forward's output (the RoI head's, or the dense head's when
+    the detector was built to_stage="dense_head"), score_thresh overriding SCORE_THRESH. One dict per sample."""
     from .models.post_processing import post_processing
 
-    cfg = det.cfg
-    over: Dict[str, Any] = {}
-    if score_thresh is not None:
-        over["SCORE_THRESH"] = float(check_scalar("score_thresh", score_thresh, low=0.0, high=1.0))
-    if "roi_head" in det.stage_names:
-        return post_processing(_post_processing_cfg(cfg, over), out)
-    if cfg["MODEL"]["POST_PROCESSING"].get("USE_IOU_TO_RECTIFY_SCORE", False):
-        over["USE_IOU_TO_RECTIFY_SCORE"] = False
-    pcfg = _post_processing_cfg(cfg, over)
-    boxes, cls = np.asarray(out["batch_box_preds"]), np.asarray(out["batch_cls_preds"])
-    mask = out.get("anchor_mask")
-    results = []
-    for b in range(int(out["batch_size"])):
-        keep = np.ones(boxes.shape[1], bool) if mask is None else np.asarray(mask[b], bool)
-        one = {"batch_size": 1, "batch_box_preds": boxes[b:b + 1, keep], "batch_cls_preds": cls[b:b + 1, keep],
-               "cls_preds_normalized": bool(out.get("cls_preds_normalized", False))}
-        results.extend(post_processing(pcfg, one))
-    return results
+    return post_processing(det.cfg, out, score_thresh=score_thresh)
 
 
 def detect_frame(det, sample, *, score_thresh: Optional[float] = None,

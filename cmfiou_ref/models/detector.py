@@ -300,6 +300,14 @@ def build_detector(cfg, seed: int = 0, dtype=np.float32, *, to_stage: Optional[s
 # frame -> batch
 
 
+def _range_gt_boxes(gt_boxes, point_cloud_range) -> np.ndarray:
+    """(M', 8) float32: the gt boxes [x y z dx dy dz heading class] whose centre lies in the x / y range."""
+    from ..data.calib import boxes_range_mask
+
+    g = np.asarray(gt_boxes, np.float32).reshape(-1, 8)
+    return g[boxes_range_mask(g[:, :7].astype(np.float64), point_cloud_range)]
+
+
 def frame_sample(cfg, points: np.ndarray, points_mm: np.ndarray, calib=None, gt_boxes: Optional[np.ndarray] = None,
                  training: bool = False, aug_param: Optional[np.ndarray] = None) -> Dict[str, Any]:
     """One frame dict as data.dataset makes it, from points in our layout (N, 9), for config `cfg`:
@@ -312,7 +320,7 @@ def frame_sample(cfg, points: np.ndarray, points_mm: np.ndarray, calib=None, gt_
         gt_boxes: (M, 8) [x, y, z, dx, dy, dz, heading, class 1..n] or None.
         aug_param: (3,) [rotation, flip, scale] of the augmentation applied (training; default identity).
     """
-    from ..data.calib import boxes_range_mask, range_mask
+    from ..data.calib import range_mask
     from ..ops.voxelize import voxelize
 
     d = _config.derived(cfg)
@@ -326,8 +334,7 @@ def frame_sample(cfg, points: np.ndarray, points_mm: np.ndarray, calib=None, gt_
     if calib is not None:
         out["calib"] = calib
     if gt_boxes is not None:
-        g = np.asarray(gt_boxes, np.float32).reshape(-1, 8)
-        out["gt_boxes"] = g[boxes_range_mask(g[:, :7].astype(np.float64), d["point_cloud_range"])]
+        out["gt_boxes"] = _range_gt_boxes(gt_boxes, d["point_cloud_range"])
     if training:
         out["aug_param"] = np.array([0.0, 0.0, 1.0]) if aug_param is None else np.asarray(aug_param, np.float64)
     max_voxels = d["max_number_of_voxels"]["train" if training else "test"]
@@ -369,7 +376,6 @@ def frame_view_samples(cfg, points: np.ndarray, points_mm: np.ndarray, calib=Non
     every sample carries its `transform_param` (3,) (the ResVC projection undoes it) and the frame's
     untransformed gt_boxes (for evaluation and drawing)."""
     from ..data.augment import WorldParams, apply_world_points
-    from ..data.calib import boxes_range_mask
 
     pcr = _config.derived(cfg)["point_cloud_range"]
     out = []
@@ -378,8 +384,7 @@ def frame_view_samples(cfg, points: np.ndarray, points_mm: np.ndarray, calib=Non
         s = frame_sample(cfg, apply_world_points(np.asarray(points, np.float64), wp).astype(np.float32),
                          apply_world_points(np.asarray(points_mm, np.float64), wp).astype(np.float32), calib)
         if gt_boxes is not None:
-            g = np.asarray(gt_boxes, np.float32).reshape(-1, 8)
-            s["gt_boxes"] = g[boxes_range_mask(g[:, :7].astype(np.float64), pcr)]
+            s["gt_boxes"] = _range_gt_boxes(gt_boxes, pcr)
         s["transform_param"] = p.copy()
         out.append(s)
     return out

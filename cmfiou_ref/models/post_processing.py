@@ -8,8 +8,10 @@ Reads from the detector's output dict (OpenPCDet's keys):
     cls_preds_normalized (bool, default False: a sigmoid is applied here)
     roi_labels (B, R) int 1..num_class and has_class_labels (the RoI head's labels are the RPN's)
     batch_iou_preds (B, R, 1) (optional: the IoU branch; read when POST_PROCESSING.USE_IOU_TO_RECTIFY_SCORE)
-With only the first stage (no roi_head) the dense head's batch predictions are post-processed the same
-way, as OpenPCDet does for one-stage detectors.
+With only the first stage (no roi_head: the predictions are the dense head's anchors, not rows paired with
+roi_labels) they are post-processed as OpenPCDet does for one-stage detectors: labels = argmax + 1, the
+anchors the anchor mask drops (`anchor_mask`) are not candidates, and no IoU factor (the IoU branch is the
+RoI head's).
 
 Per sample (MULTI_CLASSES_NMS False, the configs' setting):
     score, label = max over classes of sigmoid(cls) (label = roi_labels when has_class_labels, else the
@@ -28,19 +30,14 @@ in NMS keep order (descending score). Not differentiable.
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Mapping
+from typing import Any, Dict, List, Mapping, Optional
 
 import numpy as np
 
-from ..checks import InputError
+from ..checks import InputError, check_scalar
+from ..nn.dense_layers import sigmoid
 from ..ops.iou3d import boxes_iou_bev
 from ..ops.nms import balanced_score, nms_bev
-
-
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, np.float64)
-    e = np.exp(-np.abs(x))
-    return np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
 
 
 def _adaptive_nms(boxes, scores, thresh, pre_max, post_max):
@@ -62,9 +59,13 @@ def _adaptive_nms(boxes, scores, thresh, pre_max, post_max):
     return order[np.array(keep, np.int64)]
 
 
-def post_processing(cfg: Mapping, out: Mapping[str, Any]) -> List[Dict[str, np.ndarray]]:
-    """The final boxes per sample (see the module docstring). `cfg` is the full validated config."""
+def post_processing(cfg: Mapping, out: Mapping[str, Any],
+                    score_thresh: Optional[float] = None) -> List[Dict[str, np.ndarray]]:
+    """The final boxes per sample (see the module docstring). `cfg` is the full validated config;
+    `score_thresh` overrides POST_PROCESSING.SCORE_THRESH."""
     pp = cfg["MODEL"]["POST_PROCESSING"]
+    thresh = float(pp["SCORE_THRESH"]) if score_thresh is None else check_scalar("score_thresh", score_thresh,
+                                                                                  low=0.0, high=1.0)
     nms = pp["NMS_CONFIG"]
     if nms.get("MULTI_CLASSES_NMS", False):
         raise InputError("MODEL.POST_PROCESSING.NMS_CONFIG.MULTI_CLASSES_NMS: only False is supported "
@@ -81,19 +82,23 @@ def post_processing(cfg: Mapping, out: Mapping[str, Any]) -> List[Dict[str, np.n
     if cls_all.shape[:2] != box_all.shape[:2]:
         raise InputError(f"batch_cls_preds: expected shape {box_all.shape[:2]} + (C,), got {cls_all.shape}")
     n_cls = len(cfg["CLASS_NAMES"])
-    use_iou = bool(pp.get("USE_IOU_TO_RECTIFY_SCORE", False))
+    labels_all = out.get("roi_labels")
+    # the RoI head's rows pair with the rois (and their labels); the dense head's are its anchors
+    rcnn = labels_all is not None and np.ndim(labels_all) == 2 and np.shape(labels_all)[1] == box_all.shape[1]
+    use_iou = rcnn and bool(pp.get("USE_IOU_TO_RECTIFY_SCORE", False))
     iou_all = out.get("batch_iou_preds")
+    mask_all = None if rcnn else out.get("anchor_mask")
     if use_iou and iou_all is None:
         raise InputError("MODEL.POST_PROCESSING.USE_IOU_TO_RECTIFY_SCORE is True but the detector wrote no "
                          "batch_iou_preds (switch ROI_HEAD.IOU_GENERATE on, or the balanced score off)")
-    has_labels = bool(out.get("has_class_labels", False)) and "roi_labels" in out
+    has_labels = rcnn and bool(out.get("has_class_labels", False))
     results = []
     for b in range(B):
         boxes = box_all[b]
         cls = cls_all[b]
-        prob = cls if out.get("cls_preds_normalized", False) else _sigmoid(cls)
+        prob = cls if out.get("cls_preds_normalized", False) else sigmoid(np.asarray(cls, np.float64))[0]
         score = prob.max(axis=1)
-        label = (np.asarray(out["roi_labels"][b], np.int64).reshape(-1)[:boxes.shape[0]] if has_labels
+        label = (np.asarray(labels_all[b], np.int64) if has_labels
                  else prob.argmax(axis=1).astype(np.int64) + 1)
         label = np.clip(label, 1, n_cls)
         if use_iou:
@@ -102,7 +107,10 @@ def post_processing(cfg: Mapping, out: Mapping[str, Any]) -> List[Dict[str, np.n
                      else np.log(np.clip(score, 1e-12, 1.0)) - np.log(np.clip(1.0 - score, 1e-12, 1.0)))
             score = balanced_score(logit, np.asarray(iou_all[b]).reshape(-1).astype(np.float64), label,
                                    beta=pp["IOU_RECTIFIER"]).astype(np.float64)
-        sel = np.flatnonzero(score >= float(pp["SCORE_THRESH"]))
+        cand = score >= thresh
+        if mask_all is not None:
+            cand &= np.asarray(mask_all[b], bool)
+        sel = np.flatnonzero(cand)
         bx = np.ascontiguousarray(boxes[sel], np.float64)
         if nms.get("ADAPTIVE", False):
             k = _adaptive_nms(bx, score[sel], float(nms["NMS_THRESH"]), nms["NMS_PRE_MAXSIZE"],

@@ -279,7 +279,6 @@ class HeadCache(NamedTuple):
     B: int
     training: bool
     views: bool
-    outputs: Dict[str, Any]
 
 
 def _grid_width(pool_cfg) -> int:
@@ -612,7 +611,7 @@ class CPVIOUHead(Stage):
         if self.iou_generate:
             outputs["batch_iou_preds"] = iou_last.reshape(B, -1, 1)
         cache = HeadCache(iters, att_og_c, att_pg_c, parts_cache, parts.shape, roi_valid, B, bool(training),
-                          views, outputs)
+                          views)
         return outputs, cache
 
     def _sample(self, rng, rois, labels, gt, i):
