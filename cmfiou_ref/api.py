@@ -1,7 +1,7 @@
 """The deployment API: arrays in, 3D boxes out, no files and no global state.
 
     from cmfiou_ref.api import Detector3D
-    model = Detector3D.from_config("tiny", ckpt=None, seed=0)     # or Detector3D.from_checkpoint("model.npz")
+    model = Detector3D.from_config("tiny")        # bundled trained weights; or .from_checkpoint("model.npz")
     res = model(points=scan, image=rgb, calib=calib)             # scan (N, 4), rgb (H, W, 3) uint8
     res.boxes_lidar, res.boxes_camera, res.scores, res.labels
 
@@ -29,7 +29,9 @@ Outputs (`Detections`, K boxes in descending score order):
 
 Determinism: the test-time discard of the pseudo points draws from frames.frame_rng(seed, frame_id)
 (the model's `seed`, default 0; frame_id default "000000"), so the same call gives the same boxes.
-Without a checkpoint the weights are the config's seeded, UNTRAINED weights: the constructor issues an
+Without a checkpoint the weights are the config's default: for `tiny` the trained weights bundled with
+the package (cmfiou_ref.weights; trained on synthetic scenes only), for a config without bundled weights
+(and with ckpt="seeded") the config's seeded, UNTRAINED weights: the constructor then issues an
 UntrainedWeightsWarning (warnings.simplefilter("ignore", UntrainedWeightsWarning) silences it).
 """
 
@@ -97,8 +99,9 @@ class Detector3D:
     def from_config(cls, cfg="tiny", ckpt=None, seed: int = 0, *, dtype=np.float32,
                     score_thresh: Optional[float] = None) -> "Detector3D":
         """The detector of config `cfg` ('tiny', 'paper', 'released', a YAML path or a config), with
-        the weights of `ckpt` (a .npz checkpoint, or an upstream .pth) or, when None, the config's
-        weights seeded by `seed` (untrained)."""
+        the weights of `ckpt` (a .npz checkpoint, or an upstream .pth), or, when None, the config's
+        bundled trained weights (tiny) or, without them and for ckpt="seeded", its weights seeded by
+        `seed` (untrained)."""
         from .detect import load_detector
 
         return cls(load_detector(cfg, ckpt, dtype, seed=seed), seed=seed, score_thresh=score_thresh)

@@ -1,13 +1,18 @@
 """Detection as a library: load a detector (seeded or from a checkpoint), detect one frame, write KITTI results.
 
-    det  = load_detector("tiny", ckpt=None)            # or ckpt="model.npz" / "upstream.pth"
+    det  = load_detector("tiny")            # bundled trained weights; or ckpt="model.npz" / "upstream.pth" / SEEDED
     pred = detect_frame(det, frames.frame_to_sample(det.cfg, frame))
     write_kitti_result("out/data/000000.txt", pred, frame.calib, frame.image.shape[:2])
 
 Weights (`load_detector`):
-  * ckpt None: models.build_detector(cfg, seed): the config's seeded initial weights, UNTRAINED (a
-    detector of random weights: its boxes mean nothing). `det.weights_info.trained` is False and the
-    callers warn (UntrainedWeightsWarning in the API, a warning line in the commands).
+  * ckpt None: the config's default weights: for `tiny` the trained weights bundled with the package
+    (cmfiou_ref.weights: trained on synthetic scenes, model card beside them), for a config without
+    bundled weights its seeded initial weights (below). A first-stage detector (to_stage) takes the
+    bundled checkpoint's part for its stages.
+  * ckpt SEEDED ("seeded"; `--ckpt seeded` in the commands): models.build_detector(cfg, seed): the
+    config's seeded initial weights, UNTRAINED (a detector of random weights: its boxes mean nothing).
+    `det.weights_info.trained` is False and the callers warn (UntrainedWeightsWarning in the API, a
+    warning line in the commands).
   * ckpt "*.npz": a cmfiou-ref checkpoint (train.checkpoint.load_checkpoint: format, header and array
     sha256 verified, pickle-free). When its header stores a config (a config dict, as
     `config_dict(cfg)` gives, or a config name) it must be the detector's: CLASS_NAMES, DATA_CONFIG and
@@ -56,6 +61,7 @@ import numpy as np
 
 from .checks import InputError, check_generator, check_scalar
 
+SEEDED = "seeded"  # load_detector's ckpt (and --ckpt) value for the config's seeded, untrained weights
 UNTRAINED_WARNING = ("the detector runs with UNTRAINED weights (the config's seeded initial weights): its boxes "
                      "are not meaningful. Give trained weights with a checkpoint (--ckpt / ckpt=...)")
 
@@ -67,7 +73,7 @@ class UntrainedWeightsWarning(UserWarning):
 class WeightsInfo(NamedTuple):
     """Where a detector's weights came from (load_detector sets it as `det.weights_info`)."""
 
-    source: str                  # "seeded", "checkpoint" (.npz) or "upstream" (.pth, converted)
+    source: str                  # "seeded", "bundled" (cmfiou_ref.weights), "checkpoint" (.npz) or "upstream" (.pth)
     path: Optional[str]          # the checkpoint file, or None
     sha256: Optional[str]        # the checkpoint file's sha256, or None
     seed: Optional[int]          # the seed of seeded weights, or None
@@ -126,6 +132,12 @@ def _first_difference(a, b, path: str = ""):
     return None if a == b else (path, a, b)
 
 
+def config_differences(a: Mapping, b: Mapping):
+    """The first (key path, a's value, b's value) where two config dicts (`config_dict`) differ in what
+    makes the detector (CLASS_NAMES, DATA_CONFIG, MODEL), or None when they build the same detector."""
+    return _first_difference({k: a.get(k) for k in _COMPARED}, {k: b.get(k) for k in _COMPARED})
+
+
 def check_checkpoint_config(path: str, stored, cfg) -> None:
     """CheckpointError naming the first differing key when the checkpoint's stored config is not `cfg`'s
     (stored: a config dict, a config name, or None = nothing to check)."""
@@ -146,8 +158,7 @@ def check_checkpoint_config(path: str, stored, cfg) -> None:
         theirs = json.loads(json.dumps(validate_config(stored, source=f"{path} (header config)")))
     except ValueError as e:
         raise CheckpointError(f"{path}: the checkpoint's config is not a valid config: {e}") from e
-    ours = config_dict(cfg)
-    d = _first_difference({k: theirs.get(k) for k in _COMPARED}, {k: ours.get(k) for k in _COMPARED})
+    d = config_differences(theirs, config_dict(cfg))
     if d:
         key, a, b = d
         raise CheckpointError(f"{path}: the checkpoint's config differs from the detector's ({config_name(cfg)}) "
@@ -179,14 +190,30 @@ def _convert_upstream(path: str, det) -> "Dict[str, np.ndarray]":
         return load_checkpoint(out).params
 
 
+def resolve_checkpoint(cfg, ckpt=None) -> Optional[str]:
+    """The checkpoint `load_detector(cfg, ckpt)` loads: ckpt None -> the bundled weights of the config
+    (cmfiou_ref.weights.default_checkpoint) or None (seeded) when it has none; SEEDED -> None; a path
+    -> that path."""
+    if ckpt is None:
+        from .weights import default_checkpoint
+
+        return default_checkpoint(_as_config(cfg))
+    if isinstance(ckpt, str) and ckpt == SEEDED:
+        return None
+    return os.fspath(ckpt)
+
+
 def load_detector(cfg, ckpt=None, dtype=np.float32, *, seed: int = 0, to_stage: Optional[str] = None):
-    """A models.detector.Detector of config `cfg` with seeded (ckpt None) or checkpoint weights.
+    """A models.detector.Detector of config `cfg` with its default, seeded or checkpoint weights.
 
     Args:
         cfg: a config name ('tiny', 'paper', 'released'), a YAML path, or a validated config.
-        ckpt: None, a cmfiou-ref .npz checkpoint, or an upstream OpenPCDet .pth (needs torch).
+        ckpt: None (the default weights: the trained weights bundled with the package for `tiny`,
+            cmfiou_ref.weights; the config's seeded, UNTRAINED weights for a config without bundled
+            weights), SEEDED ("seeded": the seeded initial weights, whatever the config), a cmfiou-ref
+            .npz checkpoint, or an upstream OpenPCDet .pth (needs torch).
         dtype: float32 or float64 parameters.
-        seed: the weights' seed when ckpt is None.
+        seed: the weights' seed for seeded weights.
         to_stage: build module_list only up to this stage (models.build_detector), e.g. "dense_head" for
             the first stage alone; a checkpoint must then hold exactly those stages' keys.
     Returns:
@@ -200,6 +227,8 @@ def load_detector(cfg, ckpt=None, dtype=np.float32, *, seed: int = 0, to_stage: 
     from .train.checkpoint import CheckpointError, load_checkpoint
 
     cfg = _as_config(cfg)
+    bundled = ckpt is None
+    ckpt = resolve_checkpoint(cfg, ckpt)
     det = build_detector(cfg, seed=int(seed), dtype=dtype, to_stage=to_stage)
     if ckpt is None:
         det.weights_info = WeightsInfo("seeded", None, None, int(seed), False)
@@ -214,7 +243,10 @@ def load_detector(cfg, ckpt=None, dtype=np.float32, *, seed: int = 0, to_stage: 
         ck = load_checkpoint(path)
         check_checkpoint_config(path, ck.header.get("config"), cfg)
         state = ck.params
-        source = "checkpoint"
+        if bundled and to_stage is not None:  # the bundled whole detector: the built stages' part of it
+            names = set(det.params.names())
+            state = {k: v for k, v in state.items() if k in names}
+        source = "bundled" if bundled else "checkpoint"
         trained = bool(ck.header.get("epoch") or ck.header.get("iteration") or ck.header.get("source"))
     problems = det.params.check_state_dict(state, strict=True, cast=True)
     if problems:
@@ -319,6 +351,30 @@ def kitti_boxes(boxes_lidar: np.ndarray, calib, image_shape) -> KittiBoxes:
     return KittiBoxes(hwl, bbox, alpha)
 
 
+def labels_in_range(labels, calib, cfg) -> list:
+    """The GT objects a detector of config `cfg` is evaluated on: `labels` (data.kitti.KittiObject list)
+    with every object whose LiDAR box centre lies outside the config's x / y POINT_CLOUD_RANGE turned into
+    a DontCare region (same 2D box): the detector cannot see it, so it is neither a miss nor, when a
+    detection overlaps it in the image, a false positive (KITTI's DontCare rule). Upstream's 70 m range
+    covers nearly every labelled object, so this matters for small ranges (`tiny`: 25.6 m). Objects
+    already DontCare stay so."""
+    import dataclasses
+
+    from .data.calib import boxes_camera_to_lidar, range_mask
+    from .models.config import derived
+
+    pcr = derived(_as_config(cfg))["point_cloud_range"]
+    out = []
+    for o in labels:
+        if o.type != "DontCare":
+            cam = np.array([[*o.location, o.l, o.h, o.w, o.rotation_y]], dtype=np.float64)
+            centre = boxes_camera_to_lidar(cam, calib)[:, :3]
+            if not bool(range_mask(centre, pcr)[0]):
+                o = dataclasses.replace(o, type="DontCare")
+        out.append(o)
+    return out
+
+
 def pred_objects(pred: Mapping[str, np.ndarray], calib, image_shape,
                  class_names: Optional[Sequence[str]] = None) -> list:
     """data.kitti.KittiObject per predicted box (with its score): the lines write_kitti_result writes.
@@ -362,4 +418,5 @@ def write_kitti_result(path, pred: Mapping[str, np.ndarray], calib, image_shape,
 
 __all__ = ["load_detector", "detect_frame", "post_process", "write_kitti_result", "pred_objects", "kitti_boxes",
            "KittiBoxes", "WeightsInfo", "UntrainedWeightsWarning", "UNTRAINED_WARNING", "weights_info",
-           "warn_if_untrained", "config_dict", "config_name", "check_checkpoint_config"]
+           "warn_if_untrained", "config_dict", "config_name", "check_checkpoint_config", "config_differences",
+           "resolve_checkpoint", "SEEDED", "labels_in_range"]

@@ -24,7 +24,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.fixture(scope="module")
 def model():
     with pytest.warns(UntrainedWeightsWarning):
-        return api.Detector3D.from_config("tiny", ckpt=None, seed=0)
+        return api.Detector3D.from_config("tiny", ckpt="seeded", seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -93,6 +93,15 @@ def test_bad_inputs_are_named(model, scene):
         model(points=scene.points, image=scene.image, calib=scene.calib, score_thresh=2.0)
 
 
+def test_default_weights_are_bundled_and_trained(model):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UntrainedWeightsWarning)
+        m = api.Detector3D.from_config("tiny")
+    assert m.trained and "untrained" not in repr(m)
+    k = "dense_head.conv_cls.weight"
+    assert not np.array_equal(m.detector.state_dict()[k], model.detector.state_dict()[k])
+
+
 def test_from_checkpoint(model, tmp_path):
     p = tmp_path / "m.npz"
     save_checkpoint(str(p), model.detector.params, config=config_dict("tiny"), epoch=1)
@@ -112,4 +121,4 @@ def test_readme_snippet_runs():
     assert len(code.strip().splitlines()) == 5
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert re.match(r"\(\d+, 7\) \(\d+, 7\) \[", r.stdout) and "UntrainedWeightsWarning" in r.stderr
+    assert re.match(r"\(\d+, 7\) \(\d+, 7\) \[", r.stdout) and "UntrainedWeightsWarning" not in r.stderr

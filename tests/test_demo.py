@@ -1,5 +1,6 @@
 """`cmfiou-ref demo`: synthetic scene and a shared KITTI frame; writes its PNGs and a summary."""
 
+import re
 import subprocess
 import sys
 
@@ -25,6 +26,17 @@ def test_demo_synthetic(tmp_path, capsys):
     pseudo_px = (bev == PSEUDO_BEV_COLOUR).all(axis=2)
     assert pseudo_px.sum() > 5000 and min(PSEUDO_BEV_COLOUR) < 255 and max(PSEUDO_BEV_COLOUR) == 255
     assert read_image(tmp_path / "depth.png").shape == (750, 1242, 3)
+    # the bundled trained weights detect: boxes pass the score threshold, the frame is evaluated
+    assert "bundled trained weights" in out and "UNTRAINED" not in out
+    n_boxes = int(re.search(r"\): (\d+) boxes with score", out).group(1))
+    assert n_boxes > 0 and "this frame's 3D AP R40 moderate" in out and "time: " in out
+    assert (tmp_path / "data" / "000000.txt").is_file() and (tmp_path / "label_2" / "000000.txt").is_file()
+
+
+def test_demo_seeded_weights_warn(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--ckpt", "seeded"]) == 0
+    cap = capsys.readouterr()
+    assert "UNTRAINED" in cap.err and "seeded UNTRAINED weights" in cap.out
 
 
 @pytest.mark.skipif(kitti_samples_dir() is None, reason="KITTI sample frames (../shared/data/kitti_samples) not found")

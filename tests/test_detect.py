@@ -10,10 +10,11 @@ from cmfiou_ref import detect, frames
 from cmfiou_ref.cli import main
 from cmfiou_ref.data import kitti
 from cmfiou_ref.data.calib import boxes_camera_to_lidar, limit_period
+from cmfiou_ref.data.dataset import label_boxes
 from cmfiou_ref.data.synthetic import generate_frame, write_frame, write_splits
 from cmfiou_ref.eval.files import read_frame
 from cmfiou_ref.models import load_config
-from cmfiou_ref.train.checkpoint import save_checkpoint
+from cmfiou_ref.train.checkpoint import load_checkpoint, save_checkpoint
 from tests._kitti_paths import kitti_samples_dir
 
 SAMPLES = kitti_samples_dir()
@@ -21,7 +22,7 @@ SAMPLES = kitti_samples_dir()
 
 @pytest.fixture(scope="module")
 def det():
-    return detect.load_detector("tiny")
+    return detect.load_detector("tiny", detect.SEEDED)
 
 
 @pytest.fixture(scope="module")
@@ -46,6 +47,35 @@ def test_seeded_weights_are_untrained(det):
     assert info.source == "seeded" and info.seed == 0 and not info.trained and info.path is None
     with pytest.warns(detect.UntrainedWeightsWarning, match="UNTRAINED"):
         assert detect.warn_if_untrained(det)
+    assert not detect.weights_info(detect.load_detector("paper")).trained  # no bundled weights for paper
+
+
+def test_default_weights_are_the_bundled_trained_ones(det):
+    from cmfiou_ref import weights
+
+    path = weights.default_checkpoint(det.cfg)
+    assert path is not None and os.path.isfile(path), "the tiny weights must be bundled (cmfiou_ref/weights)"
+    d = detect.load_detector("tiny")
+    info = detect.weights_info(d)
+    assert info.source == "bundled" and info.trained and info.path == path and not detect.warn_if_untrained(d)
+    ck = load_checkpoint(path)
+    assert ck.optim_arrays == {} and ck.header["iteration"] > 0  # params only, from a real run
+    for k, v in ck.params.items():
+        np.testing.assert_array_equal(d.state_dict()[k], v, err_msg=k)
+    # a copy of tiny.yaml builds the same detector: it gets the bundled weights too; a changed one does not
+    copy = detect.config_dict(det.cfg)
+    assert detect.resolve_checkpoint(copy) == path
+    copy["MODEL"]["POST_PROCESSING"]["NMS_CONFIG"]["NMS_THRESH"] = 0.2  # another detector: no default
+    assert detect.resolve_checkpoint(copy) is None
+    assert detect.resolve_checkpoint("tiny", detect.SEEDED) is None
+    card = weights.model_card("tiny")
+    assert card["checkpoint_sha256"] == info.sha256 and card["command"].startswith("cmfiou-ref train")
+    # the first stage alone takes the bundled checkpoint's part
+    first = detect.load_detector("tiny", to_stage="dense_head")
+    assert detect.weights_info(first).source == "bundled"
+    for k, v in first.state_dict().items():
+        if k != "global_step":
+            np.testing.assert_array_equal(v, ck.params[k], err_msg=k)
 
 
 def test_checkpoint_round_trip_and_dtype(det, tmp_path):
@@ -123,7 +153,7 @@ def test_detect_frame(det, frame, pred):
 
 
 def test_first_stage_post_processing_uses_kept_anchors_only():
-    first = detect.load_detector("tiny", to_stage="dense_head")
+    first = detect.load_detector("tiny", detect.SEEDED, to_stage="dense_head")
     assert "roi_head" not in first.stage_names
     rng = np.random.default_rng(0)
     n = 40
@@ -183,7 +213,7 @@ def test_kitti_result_file_round_trip(pred, frame, tmp_path):
 def test_cli_synthetic_then_eval(tmp_path, capsys):
     out = tmp_path / "det"
     assert main(["detect", "--synthetic", "1", "--seed", "0", "--score-thresh", "0", "--out", str(out),
-                 "--no-progress"]) == 0
+                 "--ckpt", "seeded", "--no-progress"]) == 0
     cap = capsys.readouterr()
     assert "WARNING" in cap.err and "UNTRAINED" in cap.err and "1 of 1 frames" in cap.out
     for rel in ("data/000000.txt", "vis/000000_bev.png", "vis/000000_image.png", "label_2/000000.txt", "frames.txt"):
@@ -198,7 +228,8 @@ def test_cli_synthetic_then_eval(tmp_path, capsys):
     r = json.loads(res.read_text())
     assert any(k.startswith("Car_3d/") for k in r) and all(0.0 <= v <= 100.0 for v in r.values())
     # a rerun finds every frame complete in the manifest
-    assert main(["detect", "--synthetic", "1", "--score-thresh", "0", "--out", str(out), "--no-progress"]) == 0
+    assert main(["detect", "--synthetic", "1", "--score-thresh", "0", "--out", str(out), "--ckpt", "seeded",
+                 "--no-progress"]) == 0
     assert "1 skipped" in capsys.readouterr().out
 
 
@@ -223,9 +254,31 @@ def test_cli_kitti_tree_with_a_corrupted_frame(tmp_path, capsys):
                  "--split", str(root / "ImageSets" / "val.txt"), "--out", str(tmp_path / "e.json")]) == 0
 
 
+def test_labels_outside_the_range_are_dontcare():
+    frame = frames.synthetic_frame(0, 0)
+    cfg = load_config("tiny")
+    got = detect.labels_in_range(frame.labels, frame.calib, cfg)
+    boxes, _ = label_boxes(frame.labels, frame.calib, class_names=tuple({o.type for o in frame.labels}), use_van=False)
+    pcr = cfg["DATA_CONFIG"]["POINT_CLOUD_RANGE"]
+    inside = (boxes[:, 0] >= pcr[0]) & (boxes[:, 0] <= pcr[3]) & (boxes[:, 1] >= pcr[1]) & (boxes[:, 1] <= pcr[4])
+    assert inside.any() and not inside.all()  # the scene has both, so the test can fail both ways
+    for o, g, keep in zip(frame.labels, got, inside):
+        assert g.type == (o.type if keep else "DontCare") and g.bbox == o.bbox and g.location == o.location
+
+
+def test_cli_default_weights_and_ranged_gt(tmp_path, capsys):
+    out = tmp_path / "det"
+    assert main(["detect", "--synthetic", "1", "--seed", "3", "--out", str(out), "--no-progress"]) == 0
+    cap = capsys.readouterr()
+    assert "UNTRAINED" not in cap.err and "weights.tiny.npz" not in cap.out and "tiny.npz" in cap.out
+    gt = kitti.read_label(out / "label_2" / "000000.txt")
+    want = detect.labels_in_range(frames.synthetic_frame(3, 0).labels, frames.synthetic_frame(3, 0).calib, "tiny")
+    assert [o.type for o in gt] == [o.type for o in want]
+
+
 def test_cli_bad_checkpoint_writes_nothing(tmp_path, capsys):
     ck = tmp_path / "cut.npz"
-    save_checkpoint(str(ck), detect.load_detector("tiny").params)
+    save_checkpoint(str(ck), detect.load_detector("tiny", detect.SEEDED).params)
     ck.write_bytes(ck.read_bytes()[:1000])
     out = tmp_path / "det"
     assert main(["detect", "--synthetic", "1", "--ckpt", str(ck), "--out", str(out), "--no-progress"]) == 2

@@ -175,8 +175,8 @@ def test_forward_backward_contract(tiny, small_batch):
             assert out[k] is run.outputs[k]
     assert out["voxel_features"].shape == (small_batch["voxels"].shape[0], 9)
     assert out["spatial_features"].shape == (1, 32, 16, 16) and out["spatial_features_stride"] == 8
-    assert out["spatial_features_2d"].shape == (1, 64, 16, 16)
-    assert out["batch_cls_preds"].shape == (1, 16 * 16 * 6, 3) and out["rois"].shape == (1, 64, 7)
+    assert out["spatial_features_2d"].shape == (1, 64, 64, 64)  # tiny's deblocks: 4x / 8x, to stride 2
+    assert out["batch_cls_preds"].shape == (1, 64 * 64 * 6, 3) and out["rois"].shape == (1, 64, 7)
     loss, terms, d_out = det.get_training_loss(out, runs)
     assert set(terms) == {"rpn_loss_cls", "rpn_loss_loc", "rpn_loss_dir", "rpn_loss", "loss"}
     assert np.isfinite(loss) and loss == terms["loss"] == terms["rpn_loss"]

@@ -312,3 +312,39 @@ def test_bad_arguments_are_named_errors(small_cfg, reference, tmp_path, capsys):
         del os.environ[loop.KILL_ENV]
     assert rc == 2 and loop.KILL_ENV in err, err
     assert not os.path.exists(out)
+
+
+def test_write_bundle_of_a_finished_run(small_cfg, reference, tmp_path):
+    """cmfiou_ref.weights.bundle.write_bundle: params-only checkpoint (the last epoch's arrays, its config
+    and iteration), the gzipped log (reproducible bytes) and the model card with the val curve and the
+    test AP of a given eval JSON; the checkpoint loads into detect as trained weights."""
+    import gzip
+
+    from cmfiou_ref.detect import load_detector
+    from cmfiou_ref.weights.bundle import AP_KEYS, write_bundle
+
+    ref, _ = reference
+    test_eval = tmp_path / "eval.json"
+    test_eval.write_text(json.dumps({AP_KEYS["Car"]: 12.5, AP_KEYS["Pedestrian"]: 0.0}))
+    card = write_bundle(ref, "small", command="cmfiou-ref train --cfg small.yaml ...", test_eval=str(test_eval),
+                        test={"frames": 1, "stream_seed": loop.TEST_STREAM_OFFSET}, out_dir=str(tmp_path / "w"))
+    ck = load_checkpoint(str(tmp_path / "w" / "small.npz"))
+    last = load_checkpoint(os.path.join(ref, f"checkpoint_epoch_{EPOCHS}.npz"))
+    assert ck.optim_arrays == {} and ck.header["iteration"] == last.header["iteration"] == STEPS
+    assert ck.header["config"] == last.header["config"] and list(ck.params) == list(last.params)
+    for k, v in last.params.items():
+        np.testing.assert_array_equal(ck.params[k], v, err_msg=k)
+    with open(os.path.join(ref, loop.LOG_FILE), "rb") as f:
+        log = f.read()
+    gz = (tmp_path / "w" / "small_log.jsonl.gz").read_bytes()
+    assert gzip.decompress(gz) == log
+    with open(tmp_path / "w" / "small.json", encoding="utf-8") as f:
+        assert json.load(f) == card
+    assert card["iterations"] == STEPS and card["checkpoint_sha256"] == _sha(tmp_path / "w" / "small.npz")
+    assert [r["epoch"] for r in card["val_curve"]] == list(range(1, EPOCHS + 1))
+    assert card["test"]["ap"] == {"Car": 12.5, "Pedestrian": 0.0, "Cyclist": None}
+    assert load_detector(small_cfg, str(tmp_path / "w" / "small.npz")).weights_info.trained
+    # the same run bundled again: the same bytes (a reproducible bundle)
+    write_bundle(ref, "small", command=card["command"], out_dir=str(tmp_path / "w2"))
+    assert (tmp_path / "w2" / "small_log.jsonl.gz").read_bytes() == gz
+    assert _sha(tmp_path / "w2" / "small.npz") == card["checkpoint_sha256"]

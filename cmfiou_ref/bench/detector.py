@@ -12,8 +12,9 @@ Records (medians over --repeat):
     - "forward 3 views": the ROT_NUM test-time views (models.detector.make_view_batch: every view its own
       batch entry through the first stages), the RoI head pooling view i at iteration i;
     - "post_processing": score threshold + NMS on the head's predictions.
-Peak memory of a separate, untimed one-view forward in `extra` (tracemalloc peak: a lower bound; ru_maxrss:
-the process's high-water mark, an upper bound), as bench.stage1.
+Peak memory of a one-view forward in `extra`, as bench.stage1: `process_peak_rss_mib` (a fresh process
+running only our detector and its post-processing once: the target's figure), and, in this process,
+tracemalloc's peak (a lower bound) and ru_maxrss (an upper bound: torch and the twin included).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import os
 import numpy as np
 
 from .registry import bench, record
-from .stage1 import _batch, _median, _peak_memory, import_twin
+from .stage1 import _batch, _median, _peak_memory, import_twin, process_peak_memory
 
 
 def _head_twin(cfg, det):
@@ -69,6 +70,7 @@ def bench_detector(ctx):
     extra = {"config": name, "input": what, "rot_num": cfg["MODEL"]["ROI_HEAD"]["ROT_NUM"],
              "numba_threads": int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count()))}
     extra.update(_peak_memory(full))
+    extra.update(process_peak_memory(name, None, ctx.quick, post=True))
     twin = _head_twin(cfg, det)
     ref_head = None
     if twin is not None:

@@ -20,12 +20,15 @@ spconv runs at torch 1 thread (its only correct CPU setting); the twin's dense t
 machine's torch threads (torch.get_num_threads() at import, printed in `extra`). Our numba threads:
 NUMBA_NUM_THREADS / the machine's cores.
 
-Peak memory, measured in a separate, untimed forward, both in `extra` of the forward row:
-`tracemalloc_peak_mib` = the peak of the Python and numpy allocations during that forward (numpy reports
-its buffers to tracemalloc; arrays a numba kernel allocates itself, through numba's NRT, are not traced,
-so this is a lower bound of the stage's own peak); `ru_maxrss_mib` = the process's resident high-water
-mark (resource.getrusage ru_maxrss) after the run, absolute, so an upper bound: it includes the
-interpreter, numba's compiled code, torch, the twin and its copy of the weights.
+Peak memory, in `extra` of the forward row: `process_peak_rss_mib` = the resident high-water mark of a
+fresh process that builds the detector, makes the input and runs one eval forward, nothing else
+(`process_peak_memory`; what the memory targets mean: interpreter, numba's compiled code, weights,
+input and forward, no torch), with `process_rss_before_forward_mib` the mark before its forward; and,
+in this process, from a separate untimed forward: `tracemalloc_peak_mib` = the peak of the Python and
+numpy allocations during that forward (numpy reports its buffers to tracemalloc; arrays a numba kernel
+allocates itself, through numba's NRT, are not traced, so this is a lower bound of the stage's own
+peak); `ru_maxrss_mib` = this process's resident high-water mark after the run, absolute, so an upper
+bound: it includes torch, the twin and its copy of the weights, and the earlier rows.
 
 The twin lives in validation/ (it needs torch and spconv, validation extras); it is imported here lazily,
 only inside the bench function, from the repository checkout (reference None when it cannot be imported).
@@ -118,6 +121,45 @@ def _peak_memory(fn):
     return {"tracemalloc_peak_mib": round(peak / 2 ** 20, 1), "ru_maxrss_mib": round(rss, 1)}
 
 
+def _child_peak(name: str, to_stage, quick: bool, post: bool) -> dict:
+    """In a fresh process: build the detector, make the input, run one eval forward (and
+    post-processing); the process's ru_maxrss before the forward and after it, in MiB."""
+    import resource
+
+    from ..models import build_detector, load_config
+    from ..models.post_processing import post_processing
+
+    cfg = load_config(name)
+    det = build_detector(cfg, seed=0, to_stage=to_stage)
+    batch, _ = _batch(cfg, quick)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    out, _ = det.forward(batch, training=False)
+    if post:
+        post_processing(cfg, out)
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {"before_forward_mib": round(before, 1), "peak_mib": round(after, 1)}
+
+
+def process_peak_memory(name: str, to_stage=None, quick: bool = False, post: bool = False) -> dict:
+    """The peak resident memory of a process that runs only our detector once (`_child_peak` in a fresh
+    interpreter with this process's environment, so NUMBA_NUM_THREADS / OPENBLAS_NUM_THREADS hold):
+    the figure the issues' memory targets mean (no torch, no twin, no earlier bench rows in it).
+    `process_peak_rss_mib` is that process's whole high-water mark (interpreter, numba's compiled code,
+    the weights, the input frame and the forward); `process_rss_before_forward_mib` the same mark just
+    before the forward. None values when the child fails (its stderr tail is kept)."""
+    import json
+    import subprocess
+
+    code = ("import json, sys; from cmfiou_ref.bench.stage1 import _child_peak; "
+            f"print(json.dumps(_child_peak({name!r}, {to_stage!r}, {bool(quick)!r}, {bool(post)!r})))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1800)
+    if r.returncode != 0:
+        return {"process_peak_rss_mib": None, "process_rss_before_forward_mib": None,
+                "process_error": r.stderr.strip()[-400:]}
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    return {"process_peak_rss_mib": got["peak_mib"], "process_rss_before_forward_mib": got["before_forward_mib"]}
+
+
 @bench("stage1")
 def bench_stage1(ctx):
     from ..models import build_detector, load_config
@@ -192,6 +234,7 @@ def bench_stage1(ctx):
     extra = {"config": name, "input": what, "numba_threads": int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count())),
              "rois": int(out["rois"].shape[1]) if "rois" in out else None}
     extra.update(_peak_memory(lambda: det.forward(batch, training=False)))
+    extra.update(process_peak_memory(name, "dense_head", ctx.quick))
     if twin is not None:
         extra["torch_threads"] = twin[0].get_num_threads()
     stage_rows = []

@@ -13,7 +13,9 @@ Per frame (cmfiou_ref.frames -> cmfiou_ref.detect -> cmfiou_ref.viz), under --ou
                          red with their score (front edge orange), GT boxes green (front edge yellow)
     vis/<id>_image.png   the camera image with the FOV points by depth and the projected 3D boxes
     label_2/<id>.txt     synthetic frames only: their ground truth, so `cmfiou-ref eval --gt-dir OUT/label_2`
-                         runs on the output as it does on a KITTI tree's training/label_2
+                         runs on the output as it does on a KITTI tree's training/label_2; objects whose
+                         centre lies outside the config's x / y range are written as DontCare regions
+                         (detect.labels_in_range: the detector cannot see them)
     frames.txt           at the end: the ids of the frames that finished, in order (eval's --split)
 Every file is written atomically, after the whole frame has been computed: a frame that fails (a
 truncated .bin, a bad calib: the error names the file) leaves none of its files, is listed by id at the
@@ -22,8 +24,10 @@ other config, truncated file) stops the command before anything is written (exit
 the file and the key).
 
 Weights: --ckpt (a cmfiou-ref .npz, or an upstream .pth converted on the fly, torch needed); without
-it the config's seeded weights (--weights-seed), which are UNTRAINED: a warning line says so. The
-test-time discard of the pseudo points draws from frames.frame_rng(--seed, frame id).
+it the weights bundled for the config (tiny: trained on synthetic scenes, cmfiou_ref.weights), for a
+config without bundled weights, and with `--ckpt seeded`, the config's seeded weights (--weights-seed),
+which are UNTRAINED: a warning line says so. The test-time discard of the pseudo points draws from
+frames.frame_rng(--seed, frame id).
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ class DetectJob:
 
     root: str                           # --out
     cfg: str                            # config name or absolute YAML path (reloaded in workers)
-    ckpt: Optional[str] = None          # absolute checkpoint path or None (seeded weights)
+    ckpt: Optional[str] = None          # absolute checkpoint path (the bundled one by default) or None: seeded
     data: Optional[str] = None          # absolute KITTI folder, or None for synthetic frames
     seed: int = 0                       # synthetic scene stream and the test-time discard
     weights_seed: int = 0
@@ -76,9 +80,9 @@ class DetectJob:
 
     def detector(self):
         if self._det is None:
-            from ..detect import load_detector
+            from ..detect import SEEDED, load_detector
 
-            self._det = load_detector(self.cfg, self.ckpt, seed=self.weights_seed)
+            self._det = load_detector(self.cfg, self.ckpt or SEEDED, seed=self.weights_seed)
         return self._det
 
     def use_detector(self, det) -> None:
@@ -107,6 +111,15 @@ class DetectJob:
         rng = frames.frame_rng(self.seed, fid)
         sample = frames.frame_to_sample(det.cfg, frame, rng, points=points, views=self.views)
         return sample, detect_frame(det, sample, score_thresh=self.score_thresh, rng=rng)
+
+    def write_gt(self, fid: str, frame) -> None:
+        """label_2/<id>.txt of a synthetic frame: its ground truth as the detector is evaluated on it
+        (detect.labels_in_range: objects outside the config's range are DontCare regions)."""
+        from ..data import kitti
+        from ..detect import labels_in_range
+
+        labels = labels_in_range(frame.labels, frame.calib, self.detector().cfg)
+        kitti.write_label(os.path.join(self.root, "label_2", f"{fid}.txt"), labels, decimals=2)
 
     def outputs(self, fid: str) -> list:
         out = [os.path.join("data", f"{fid}.txt"), os.path.join("vis", f"{fid}_bev.png"),
@@ -147,7 +160,7 @@ class DetectJob:
         viz.save_png(os.path.join(self.root, "vis", f"{fid}_bev.png"), bev)
         viz.save_png(os.path.join(self.root, "vis", f"{fid}_image.png"), img)
         if self.data is None:
-            kitti.write_label(os.path.join(self.root, "label_2", f"{fid}.txt"), frame.labels, decimals=2)
+            self.write_gt(fid, frame)
         write_kitti_result(os.path.join(self.root, "data", f"{fid}.txt"), pred, frame.calib, frame.image.shape[:2])
         scores = [float(s) for s in pred["pred_scores"]]
         return {"boxes": len(scores), "gt": 0 if gt is None else int(len(gt)),
@@ -172,9 +185,10 @@ def add_model_arguments(p):
     """--cfg, --ckpt, --weights-seed, --score-thresh, --views (the detector; `load_weights` reads them)."""
     p.add_argument("--cfg", default="tiny", help="config name (tiny, paper, released) or YAML path (default tiny)")
     p.add_argument("--ckpt", default=None,
-                   help="weights: a cmfiou-ref .npz checkpoint or an upstream .pth (default: the config's "
-                        "seeded, untrained weights)")
-    p.add_argument("--weights-seed", type=int, default=0, help="seed of the seeded weights without --ckpt (default 0)")
+                   help="weights: a cmfiou-ref .npz checkpoint, an upstream .pth, or 'seeded' (the config's "
+                        "seeded, untrained weights); default: the weights bundled for the config (tiny: "
+                        "trained on synthetic scenes, cmfiou_ref/weights), else seeded")
+    p.add_argument("--weights-seed", type=int, default=0, help="seed of the seeded weights (default 0)")
     p.add_argument("--score-thresh", type=float, default=None, metavar="T",
                    help="score threshold (default: the config's POST_PROCESSING.SCORE_THRESH; 0 keeps every "
                         "box NMS keeps)")
@@ -226,16 +240,22 @@ def load_weights(args, command: str = NAME):
     """(det, cfg_arg, ckpt) of the add_model_arguments flags: --score-thresh checked, the detector
     loaded and verified (before anything is written: a bad checkpoint leaves --out untouched), and
     the untrained-weights warning printed on stderr when its weights are untrained."""
-    from ..detect import UNTRAINED_WARNING, load_detector, weights_info
+    from ..detect import SEEDED, UNTRAINED_WARNING, load_detector, resolve_checkpoint, weights_info
     from ..models.config import CONFIG_NAMES
 
     if args.score_thresh is not None and not 0.0 <= args.score_thresh <= 1.0:
         raise ValueError(f"{command}: --score-thresh must be in [0, 1], got {args.score_thresh}")
     cfg_arg = args.cfg if args.cfg in CONFIG_NAMES else os.path.abspath(args.cfg)
-    ckpt = os.path.abspath(args.ckpt) if args.ckpt else None
-    det = load_detector(cfg_arg, ckpt, seed=args.weights_seed)
+    if args.ckpt is None:  # the config's bundled weights, when it has them (an absolute path for the jobs)
+        ckpt = resolve_checkpoint(cfg_arg)
+    else:
+        ckpt = None if args.ckpt == SEEDED else os.path.abspath(args.ckpt)
+    det = load_detector(cfg_arg, ckpt or SEEDED, seed=args.weights_seed)
     if not weights_info(det).trained:
-        what = "no --ckpt given" if ckpt is None else f"{ckpt} records no training (epoch 0, iteration 0)"
+        if ckpt is not None:
+            what = f"{ckpt} records no training (epoch 0, iteration 0)"
+        else:
+            what = "--ckpt seeded" if args.ckpt == SEEDED else "no --ckpt given and no bundled weights for this config"
         print(f"cmfiou-ref {command}: WARNING: {what}: {UNTRAINED_WARNING}", file=sys.stderr, flush=True)
     return det, cfg_arg, ckpt
 

@@ -15,7 +15,8 @@ robustness.perturbation_rng(--seed, frame, perturbation)) -> frames.frame_to_sam
 from frames.frame_rng(--seed, frame), the same in every setting) -> detect_frame -> the KITTI results
 file. Under --out (default ./robustness_out):
     <setting>/data/<id>.txt   KITTI results of the frame under the setting
-    label_2/<id>.txt          synthetic frames only: their ground truth (written by the clean task)
+    label_2/<id>.txt          synthetic frames only: their ground truth (written by the clean task; objects
+                              outside the config's range as DontCare, as `detect` writes it)
     <setting>/eval.json       the setting's full KITTI evaluation (what `cmfiou-ref eval` writes)
     frames.txt                the frames evaluated: those that finished in every setting
     robustness.json           per setting: perturbation, level, sigma, 3D AP R40 moderate per class,
@@ -102,7 +103,7 @@ class RobustnessJob(DetectJob):
         seen, fp = robustness.perturbed_points(frame, setting, rng, points=clean)
         _, pred = self.predict(fid, seen, fp)
         if self.data is None and setting.kind is None:
-            kitti.write_label(os.path.join(self.root, "label_2", f"{fid}.txt"), frame.labels, decimals=2)
+            self.write_gt(fid, frame)
         write_kitti_result(os.path.join(self.root, name, "data", f"{fid}.txt"), pred, frame.calib,
                            frame.image.shape[:2])
         scores = [float(s) for s in pred["pred_scores"]]

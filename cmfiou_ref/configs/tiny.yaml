@@ -7,6 +7,11 @@
 #   - voxels 0.2 x 0.2 x 0.1 m: grid (x, y, z) = (128, 128, 40); sparse z 41 -> 21 -> 11 -> 5 -> conv_out 2,
 #     so HeightCompression stacks D = 2 heights (channel c * 2 + z), as upstream stacks 4; the BEV map
 #     at stride 8 is 16 x 16 (1.6 m cells);
+#   - the BEV backbone's deblocks upsample 4x and 8x, so the dense head sees a 64 x 64 map at stride 2
+#     (0.4 m cells, upstream's: stride 8 of 0.05 m voxels), and the anchors are as dense as upstream's.
+#     At 1.6 m cells no car anchor reached its 0.6 matched IoU: each object got only its forced best
+#     anchor as a positive, and training the RPN stalled (loc loss 2.2, direction loss at chance after
+#     400 steps);
 #   - 16 channels in the 3D backbone (NUM_BEV_FEATURES = 16 * 2 = 32), 16 / 32 in the BEV backbone,
 #     one S2D basic block per level, one conv per BEV block;
 #   - RoI head scaled alike: 32-wide FCs, 3^3 / 2^3 grids, 32 RoIs per image.
@@ -40,15 +45,50 @@ MODEL:
         LAYER_NUMS: [1, 1]
         LAYER_STRIDES: [1, 2]
         NUM_FILTERS: [16, 32]
-        UPSAMPLE_STRIDES: [1, 2]
+        UPSAMPLE_STRIDES: [4, 8]
         NUM_UPSAMPLE_FILTERS: [32, 32]
+
+    DENSE_HEAD:
+        # released's anchors, at the stride-2 map of the deblocks above
+        ANCHOR_GENERATOR_CONFIG: [
+            {
+                'class_name': 'Car',
+                'anchor_sizes': [[3.9, 1.6, 1.56]],
+                'anchor_rotations': [0, 1.57],
+                'anchor_bottom_heights': [-1.78],
+                'align_center': False,
+                'feature_map_stride': 2,
+                'matched_threshold': 0.6,
+                'unmatched_threshold': 0.45
+            },
+            {
+                'class_name': 'Pedestrian',
+                'anchor_sizes': [[0.8, 0.6, 1.73]],
+                'anchor_rotations': [0, 1.57],
+                'anchor_bottom_heights': [-0.6],
+                'align_center': False,
+                'feature_map_stride': 2,
+                'matched_threshold': 0.5,
+                'unmatched_threshold': 0.35
+            },
+            {
+                'class_name': 'Cyclist',
+                'anchor_sizes': [[1.76, 0.6, 1.73]],
+                'anchor_rotations': [0, 1.57],
+                'anchor_bottom_heights': [-0.6],
+                'align_center': False,
+                'feature_map_stride': 2,
+                'matched_threshold': 0.5,
+                'unmatched_threshold': 0.35
+            }
+        ]
 
     ROI_HEAD:
         PART:
           IN_CHANNEL: 64
           SIZE: 7
           GRID_OFFSETS: [0., 12.8]
-          FEATMAP_STRIDE: 1.6
+          FEATMAP_STRIDE: 0.4
 
         SHARED_FC: [32, 32]
         CLS_FC: [32, 32]

@@ -103,14 +103,22 @@ def voxel_centers(indices: np.ndarray, stride: int, voxel_size, point_cloud_rang
     return (zyx[:, ::-1].astype(dt) + dt.type(0.5)) * vs + lo
 
 
+CELL_CLAMP = 2 ** 30
+
+
 def grid_point_coords(points: np.ndarray, batch_idx: np.ndarray, stride: int, voxel_size,
                       point_cloud_range) -> np.ndarray:
     """(M, 4) int64 [b, z, y, x] cells of points (M, 3) at `stride`: floor(floor((p - pc_min) / voxel_size)
-    / stride) per axis, in the points' dtype (two floor divisions, as upstream's two `//`)."""
+    / stride) per axis, in the points' dtype (two floor divisions, as upstream's two `//`).
+
+    Cells beyond +-CELL_CLAMP (grid points of a box regressed kilometres away, as an early checkpoint's
+    refinement can give) are clamped there: ops.voxel_query scans at most 2**20 cells either side, so
+    from beyond 2**30 it finds no voxel of any grid either way, and the int64 cast stays defined."""
     dt = points.dtype
     vs = np.asarray(voxel_size, dt)[:3]
     lo = np.asarray(point_cloud_range, dt)[:3]
-    cells = np.floor_divide(np.floor_divide(points - lo, vs), dt.type(stride)).astype(np.int64)  # x, y, z
+    cells = np.floor_divide(np.floor_divide(points - lo, vs), dt.type(stride))
+    cells = np.clip(cells, -CELL_CLAMP, CELL_CLAMP).astype(np.int64)  # x, y, z
     return np.concatenate([np.asarray(batch_idx, np.int64)[:, None], cells[:, ::-1]], axis=1)
 
 

@@ -20,6 +20,10 @@ Per iteration i = 0..T-1 (T = ROT_NUM), rois (B, R, 7) LiDAR boxes:
     boxes_i  = decode(rcnn_reg, rois): ResidualCoder with the roi (centre zeroed, heading kept) as anchor,
                then rotated by the roi heading and shifted by its centre (upstream generate_predicted_boxes)
     rois     <- boxes_i (detached, as upstream: the next iteration's rois carry no gradient)
+Raw-only head (ROI_GRID_POOL_MM.ENABLE false, which needs MODEL.BACKBONE_3D.MM false: the ablation of the
+pseudo branch, cmfiou_ref/configs/ablations): no pseudo grid pool, no shared_fc_layer_pg / cross_attention_layer_pg
+/ pg aux heads, no shared_sampling_fc_layers_mm; final = [cur_og, f_op, f_pp] and the IoU branch reads
+shared_sampling_fc_layers.0 alone (E wide). The pseudo point pool (ROI_POINT_POOL_MM, on points_mm) may stay on.
 Outputs (test): batch_box_preds = mean_i boxes_i (with the IoU branch: mean_i of mean(boxes_i, IoU-branch
 boxes_i), upstream), batch_cls_preds = mean_i rcnn_cls_i (B, R, 1), batch_iou_preds = the last iteration's
 IoU prediction (B, R, 1), cls_preds_normalized False. In training the rois are resampled every iteration,
@@ -44,14 +48,15 @@ as released, its reduction='mean' before the mask makes it the plain mean). The 
 the matched GT, or GIoU / DIoU / CIoU (LOSS_CONFIG.IOU_TARGET, the paper's table). The og/pg cls heads end
 with a Sigmoid and the BCE applies sigmoid again, as upstream (upstream_spec §5 quirk).
 
-Batch keys: reads batch_size, rois, roi_labels, multi_scale_3d_features, multi_scale_3d_features_mm,
-multi_scale_3d_strides, spatial_features_2d, [points, points_mm with the point pools], optional
+Batch keys: reads batch_size, rois, roi_labels, multi_scale_3d_features, [multi_scale_3d_features_mm
+unless raw-only], multi_scale_3d_strides, spatial_features_2d, [points, points_mm with the point pools], optional
 num_views / transform_param; in training also gt_boxes. Writes batch_cls_preds, batch_box_preds, cls_preds_normalized,
 [batch_iou_preds], rcnn_preds (the per-iteration predictions get_loss differentiates; a dict).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any, Dict, List, Mapping, NamedTuple, Optional
 
 import numpy as np
@@ -95,24 +100,41 @@ def _rotate_z(xyz: np.ndarray, angle: np.ndarray) -> np.ndarray:
 class _BoxCache(NamedTuple):
     dec: Any
     ry: np.ndarray
+    over: Optional[np.ndarray]  # (N, 3) bool: the size codes MAX_SIZE_CODE clamped, None when none was
+
+
+MAX_SIZE_CODE = math.log(1000.0 / 16.0)
+"""Upper clamp of the size codes (dx, dy, dz)t before exp in `decode_roi_boxes` (ours; upstream has none):
+a refined box at most 62.5 times its roi's size (mmdetection's wh_ratio_clip bound). A wild regression
+of a barely trained model (seen at epoch 1 on tiny: size codes of 30, then 8000 on the next iteration's
+absurd rois) otherwise overflows exp; below the bound the decode is upstream's, bit for bit."""
 
 
 def decode_roi_boxes(reg: np.ndarray, rois: np.ndarray):
-    """Global boxes (N, 7) from rcnn_reg (N, 7) and rois (N, 7) (upstream generate_predicted_boxes)."""
+    """Global boxes (N, 7) from rcnn_reg (N, 7) and rois (N, 7) (upstream generate_predicted_boxes; size
+    codes clamped at MAX_SIZE_CODE)."""
     anchors = rois.copy()
     anchors[:, 0:3] = 0
+    over = reg[:, 3:6] > MAX_SIZE_CODE
+    if over.any():
+        reg = reg.copy()
+        reg[:, 3:6][over] = MAX_SIZE_CODE
     local, dec = decode_boxes(reg, anchors)
     ry = rois[:, 6]
     out = local.copy()
     out[:, 0:3] = _rotate_z(local[:, 0:3], ry) + rois[:, 0:3]
-    return out, _BoxCache(dec, ry)
+    return out, _BoxCache(dec, ry, over if over.any() else None)
 
 
 def decode_roi_boxes_backward(dout: np.ndarray, cache: _BoxCache) -> np.ndarray:
     dlocal = dout.copy()
     # forward: centre = R(ry) local_centre + roi_xyz  ->  d local = R(ry)^T d centre = R(-ry) d centre
     dlocal[:, 0:3] = _rotate_z(dout[:, 0:3], -cache.ry)
-    return decode_boxes_backward(dlocal, cache.dec)
+    dreg = decode_boxes_backward(dlocal, cache.dec)
+    if cache.over is not None:
+        # forward: t' = min(t, MAX_SIZE_CODE): no gradient through the clamped codes
+        dreg[:, 3:6][cache.over] = 0
+    return dreg
 
 
 def canonical_targets(rois: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -311,8 +333,17 @@ class CPVIOUHead(Stage):
         self.T = int(cfg["ROT_NUM"])
         if not cfg.get("CROSS_ATTN", True):
             raise InputError("MODEL.ROI_HEAD.CROSS_ATTN: only True is built (the released and paper head)")
-        if not cfg["ROI_GRID_POOL"]["ENABLE"] or not cfg["ROI_GRID_POOL_MM"]["ENABLE"]:
-            raise InputError("MODEL.ROI_HEAD.ROI_GRID_POOL(_MM).ENABLE: both grid pools are required")
+        if not cfg["ROI_GRID_POOL"]["ENABLE"]:
+            raise InputError("MODEL.ROI_HEAD.ROI_GRID_POOL.ENABLE: the raw grid pool is required")
+        # the pseudo voxel branch (grid pool, shared fc, cross-attention, aux heads) reads the pseudo backbone's
+        # features: on exactly when the 3D backbone takes the pseudo path (model_info["use_mm"], BACKBONE_3D.MM)
+        self.mm = bool(cfg["ROI_GRID_POOL_MM"]["ENABLE"])
+        use_mm = bool(model_info.get("use_mm", True))
+        if self.mm != use_mm:
+            raise InputError(
+                f"MODEL.ROI_HEAD.ROI_GRID_POOL_MM.ENABLE is {self.mm} but MODEL.BACKBONE_3D.MM is {use_mm}: the pseudo "
+                + ("grid pool needs the pseudo backbone's features" if self.mm else
+                   "backbone's features would feed nothing") + " (set both true, or both false for a raw-only model)")
         self.iou_generate = bool(cfg["IOU_GENERATE"])
         self.point_aware = bool(cfg["ROI_POINT_POOL"]["ENABLE"])
         self.point_aware_mm = bool(cfg["ROI_POINT_POOL_MM"]["ENABLE"])
@@ -327,13 +358,17 @@ class CPVIOUHead(Stage):
         kw = dict(rng=rng, dtype=self.dtype)
         # module registration order = upstream's state_dict order
         self.grid_pool = RoIGridPool(cfg["ROI_GRID_POOL"], scope.scope("roi_grid_pool_layers"), dict(ch), pcr, vs, **kw)
-        self.grid_pool_mm = RoIGridPool(cfg["ROI_GRID_POOL_MM"], scope.scope("roi_grid_pool_layers_mm"), dict(ch),
-                                        pcr, vs, **kw)
+        self.grid_pool_mm = self.shared_fc_pg = self.sampling_fc_mm = self.att_pg = None
+        if self.mm:
+            self.grid_pool_mm = RoIGridPool(cfg["ROI_GRID_POOL_MM"], scope.scope("roi_grid_pool_layers_mm"), dict(ch),
+                                            pcr, vs, **kw)
         n_og = _grid_width(cfg["ROI_GRID_POOL"])
         n_pg = _grid_width(cfg["ROI_GRID_POOL_MM"])
         self.shared_fc_og = fc_layers(scope.scope("shared_fc_layer_og"), n_og, cfg["SHARED_FC"], dp, **kw)
-        self.shared_fc_pg = fc_layers(scope.scope("shared_fc_layer_pg"), n_pg, cfg["SHARED_FC"], dp, **kw)
-        pre = 4 * E
+        if self.mm:
+            self.shared_fc_pg = fc_layers(scope.scope("shared_fc_layer_pg"), n_pg, cfg["SHARED_FC"], dp, **kw)
+        n_vox = 2 if self.mm else 1  # voxel-aware modalities: raw (og), pseudo (pg)
+        pre = n_vox * 2 * E
         self.w_op, self.w_pp = _point_width(cfg, False), _point_width(cfg, True)
         self.point_pool = self.point_pool_mm = None
         if self.point_aware:
@@ -344,17 +379,19 @@ class CPVIOUHead(Stage):
             pre += self.w_pp
         if self.iou_generate:
             self.sampling_fc = fc_layers(scope.scope("shared_sampling_fc_layers.0"), n_og, cfg["SHARED_FC"], dp, **kw)
-            self.sampling_fc_mm = fc_layers(scope.scope("shared_sampling_fc_layers_mm.0"), n_pg, cfg["SHARED_FC"],
-                                            dp, **kw)
+            if self.mm:
+                self.sampling_fc_mm = fc_layers(scope.scope("shared_sampling_fc_layers_mm.0"), n_pg, cfg["SHARED_FC"],
+                                                dp, **kw)
         self.cls_layers = [fc_layers(scope.scope(f"cls_layers.{i}"), pre, cfg["CLS_FC"], dp, out_dim=1, **kw)
                            for i in range(self.T)]
         self.reg_layers = [fc_layers(scope.scope(f"reg_layers.{i}"), pre, cfg["REG_FC"], dp, out_dim=7, **kw)
                            for i in range(self.T)]
         if self.iou_generate:
-            self.sampling_iou = fc_layers(scope.scope("sampling_iou_layers.0"), 2 * E, cfg["IOU_FC"], dp, out_dim=1, **kw)
-            self.sampling_reg = fc_layers(scope.scope("sampling_reg_layers.0"), 2 * E, cfg["IOU_FC"], dp, out_dim=7, **kw)
+            n_s = n_vox * E
+            self.sampling_iou = fc_layers(scope.scope("sampling_iou_layers.0"), n_s, cfg["IOU_FC"], dp, out_dim=1, **kw)
+            self.sampling_reg = fc_layers(scope.scope("sampling_reg_layers.0"), n_s, cfg["IOU_FC"], dp, out_dim=7, **kw)
         self.aux = {}
-        for tag, on, width in (("og", True, 2 * E), ("pg", True, 2 * E),
+        for tag, on, width in (("og", True, 2 * E), ("pg", self.mm, 2 * E),
                                ("op", self.point_aware, self.w_op if self.point_aware else 0),
                                ("pp", self.point_aware_mm,
                                 self.w_pp if self.point_aware_mm else 0)):
@@ -374,12 +411,13 @@ class CPVIOUHead(Stage):
         self.bn_part = BatchNorm(cp, "1", c_in, eps=PART_BN_EPS, momentum=PART_BN_MOMENTUM, dtype=self.dtype)
         self.w_part3 = cp.add("3.weight", _init.kaiming_uniform(rng, (self.part_size ** 2, c_in, 1, 1), dtype=self.dtype))
         self.att_og = _CrossAttention(scope.scope("cross_attention_layer_og"), E, rng, self.dtype)
-        self.att_pg = _CrossAttention(scope.scope("cross_attention_layer_pg"), E, rng, self.dtype)
+        if self.mm:
+            self.att_pg = _CrossAttention(scope.scope("cross_attention_layer_pg"), E, rng, self.dtype)
         # the head's own Generator for training draws when forward gets none (seeded from the construction rng)
         self.own_rng = np.random.default_rng(int(rng.integers(0, 2 ** 63 - 1)))
         self._loss_cfg(cfg)
-        self.reads = ("batch_size", "rois", "roi_labels", "multi_scale_3d_features", "multi_scale_3d_features_mm",
-                      "multi_scale_3d_strides", "spatial_features_2d")
+        self.reads = ("batch_size", "rois", "roi_labels", "multi_scale_3d_features") + \
+            (("multi_scale_3d_features_mm",) if self.mm else ()) + ("multi_scale_3d_strides", "spatial_features_2d")
         if self.point_aware:
             self.reads += ("points",)
         if self.point_aware_mm:
@@ -494,7 +532,7 @@ class CPVIOUHead(Stage):
             rois = rois.copy()
             rois[~roi_valid] = np.array(PAD_ROI, dt)
             labels = np.where(roi_valid, labels, 1)
-        feats, feats_mm = inputs["multi_scale_3d_features"], inputs["multi_scale_3d_features_mm"]
+        feats, feats_mm = inputs["multi_scale_3d_features"], inputs.get("multi_scale_3d_features_mm")
         strides = inputs["multi_scale_3d_strides"]
         sf2d = check_float("spatial_features_2d", inputs["spatial_features_2d"], dtype=dt)
         gt = None
@@ -523,20 +561,25 @@ class CPVIOUHead(Stage):
             R = cur_rois.shape[1]
             flat = cur_rois.reshape(-1, 7)
             f3, f3_rows = self._view_features(feats, B, view, n_views)
-            f3m, f3m_rows = self._view_features(feats_mm, B, view, n_views)
+            f3m, f3m_rows = self._view_features(feats_mm, B, view, n_views) if self.mm else (None, None)
             rois_score = _map_boxes(cur_rois, tp, i, 0).astype(dt) if (views and i >= 1) else cur_rois
             part, pc = part_scores(parts, rois_score, self.part_size, self.part_offsets, self.part_stride)
             pooled, gc = self.grid_pool.forward(cur_rois, f3, strides, training)
-            pooled_mm, gcm = self.grid_pool_mm.forward(cur_rois, f3m, strides, training)
+            pooled_mm = gcm = fc_pg = cur_pg = None
+            if self.mm:
+                pooled_mm, gcm = self.grid_pool_mm.forward(cur_rois, f3m, strides, training)
             s_og, fc_og = self.shared_fc_og.forward(pooled, training, rng)
-            s_pg, fc_pg = self.shared_fc_pg.forward(pooled_mm, training, rng)
+            if self.mm:
+                s_pg, fc_pg = self.shared_fc_pg.forward(pooled_mm, training, rng)
             shared_og.append(s_og)
-            shared_pg.append(s_pg)
             cur_og, ca = self.att_og.forward(np.stack(shared_og))
             att_og_c.append(ca)
-            cur_pg, cam = self.att_pg.forward(np.stack(shared_pg))
-            att_pg_c.append(cam)
-            final = [cur_og, cur_pg]
+            final = [cur_og]
+            if self.mm:
+                shared_pg.append(s_pg)
+                cur_pg, cam = self.att_pg.forward(np.stack(shared_pg))
+                att_pg_c.append(cam)
+                final.append(cur_pg)
             pcache = pcache_mm = None
             f_op = f_pp = None
             if self.point_aware:
@@ -646,18 +689,22 @@ class CPVIOUHead(Stage):
         if training:
             s_rois, s_info = self._sampling_rois(rng, tgt, len(self.last_stage_outputs))
             pooled, c["grid"] = self.grid_pool.forward(s_rois, f3, strides, training)
-            pooled_mm, c["grid_mm"] = self.grid_pool_mm.forward(s_rois, f3m, strides, training)
+            if self.mm:
+                pooled_mm, c["grid_mm"] = self.grid_pool_mm.forward(s_rois, f3m, strides, training)
             c["info"] = s_info
         else:
             s_rois = rois
         fs, c["fc"] = self.sampling_fc.forward(pooled, training, rng)
-        fsm, c["fc_mm"] = self.sampling_fc_mm.forward(pooled_mm, training, rng)
-        feat = np.concatenate([fsm, fs], axis=1)  # pseudo first (upstream)
+        if self.mm:
+            fsm, c["fc_mm"] = self.sampling_fc_mm.forward(pooled_mm, training, rng)
+            feat = np.concatenate([fsm, fs], axis=1)  # pseudo first (upstream)
+        else:
+            fsm, feat = fs[:, :0], fs
         iou, c["iou"] = self.sampling_iou.forward(feat, training, rng)
         reg, c["reg"] = self.sampling_reg.forward(feat, training, rng)
         flat = s_rois.reshape(-1, 7)
         boxes, c["boxes"] = decode_roi_boxes(reg, flat)
-        c["iou_raw"], c["reg_raw"], c["rois"], c["E"] = iou[:, 0], reg, flat, fs.shape[1]
+        c["iou_raw"], c["reg_raw"], c["rois"], c["E"] = iou[:, 0], reg, flat, fsm.shape[1]  # E: the pseudo width
         return iou[:, 0], boxes, c
 
     def _sampling_rois(self, rng, tgt, i):
@@ -836,8 +883,8 @@ class CPVIOUHead(Stage):
             d_parts += part_scores_backward(d_cls, it.part, R, self.part_size)
             E2 = 2 * self.E
             d_cur_og = d_final[:, :E2].copy()
-            d_cur_pg = d_final[:, E2:2 * E2].copy()
-            off = 2 * E2
+            d_cur_pg = d_final[:, E2:2 * E2].copy() if self.mm else None
+            off = (2 if self.mm else 1) * E2
             d_op = d_pp = None
             if self.point_aware:
                 n = self.w_op
@@ -874,15 +921,17 @@ class CPVIOUHead(Stage):
                 self.point_pool_mm.backward(d_pp, it.point_mm)
             # cross-attention over iterations 0..i: gradients to every earlier shared feature
             g_og = self.att_og.backward(d_cur_og, cache.att_og[i])
-            g_pg = self.att_pg.backward(d_cur_pg, cache.att_pg[i])
+            g_pg = self.att_pg.backward(d_cur_pg, cache.att_pg[i]) if self.mm else None
             for j in range(i + 1):
                 d_shared_og[j] = g_og[j] if d_shared_og[j] is None else d_shared_og[j] + g_og[j]
-                d_shared_pg[j] = g_pg[j] if d_shared_pg[j] is None else d_shared_pg[j] + g_pg[j]
+                if self.mm:
+                    d_shared_pg[j] = g_pg[j] if d_shared_pg[j] is None else d_shared_pg[j] + g_pg[j]
             # iteration i's shared features are final now (later iterations were processed first)
             d_pool = self.shared_fc_og.backward(d_shared_og[i], it.fc_og)
-            d_pool_mm = self.shared_fc_pg.backward(d_shared_pg[i], it.fc_pg)
             self._add_sparse(d_feats, self.grid_pool.backward(d_pool, it.grid[0]), it.grid[1])
-            self._add_sparse(d_feats_mm, self.grid_pool_mm.backward(d_pool_mm, it.grid_mm[0]), it.grid_mm[1])
+            if self.mm:
+                d_pool_mm = self.shared_fc_pg.backward(d_shared_pg[i], it.fc_pg)
+                self._add_sparse(d_feats_mm, self.grid_pool_mm.backward(d_pool_mm, it.grid_mm[0]), it.grid_mm[1])
             # IoU branch
             if it.iou is not None:
                 c = it.iou
@@ -900,18 +949,26 @@ class CPVIOUHead(Stage):
                     g_reg = np.zeros((K, 7), dt) if g_reg is None else np.asarray(g_reg, dt)
                     d_feat = self.sampling_iou.backward(g_iou[:, None], c["iou"])
                     d_feat = d_feat + self.sampling_reg.backward(g_reg, c["reg"])
-                    E = c["E"]
-                    d_ps_mm = self.sampling_fc_mm.backward(np.ascontiguousarray(d_feat[:, :E]), c["fc_mm"])
+                    E = c["E"]  # [pseudo (E wide, mm only), raw]
                     d_ps = self.sampling_fc.backward(np.ascontiguousarray(d_feat[:, E:]), c["fc"])
+                    d_ps_mm = None
+                    if self.mm:
+                        d_ps_mm = self.sampling_fc_mm.backward(np.ascontiguousarray(d_feat[:, :E]), c["fc_mm"])
                     if "grid" in c:  # training: the branch pooled its own rois
                         self._add_sparse(d_feats, self.grid_pool.backward(d_ps, c["grid"]), it.grid[1])
-                        self._add_sparse(d_feats_mm, self.grid_pool_mm.backward(d_ps_mm, c["grid_mm"]), it.grid_mm[1])
+                        if self.mm:
+                            self._add_sparse(d_feats_mm, self.grid_pool_mm.backward(d_ps_mm, c["grid_mm"]),
+                                             it.grid_mm[1])
                     else:  # test: the branch shares the main pooling (same rois)
                         self._add_sparse(d_feats, self.grid_pool.backward(d_ps, it.grid[0]), it.grid[1])
-                        self._add_sparse(d_feats_mm, self.grid_pool_mm.backward(d_ps_mm, it.grid_mm[0]), it.grid_mm[1])
+                        if self.mm:
+                            self._add_sparse(d_feats_mm, self.grid_pool_mm.backward(d_ps_mm, it.grid_mm[0]),
+                                             it.grid_mm[1])
         d_sf2d = self._conv_part_backward(d_parts, cache.parts)
-        return {"multi_scale_3d_features": d_feats, "multi_scale_3d_features_mm": d_feats_mm,
-                "spatial_features_2d": d_sf2d}
+        out = {"multi_scale_3d_features": d_feats, "spatial_features_2d": d_sf2d}
+        if self.mm:
+            out["multi_scale_3d_features_mm"] = d_feats_mm
+        return out
 
     @staticmethod
     def _add_sparse(target: Dict[str, Any], d: Mapping[str, np.ndarray], rows):

@@ -45,7 +45,9 @@ Run directory (RUN_DIR):
     eval_epoch_<k>.json        KITTI AP at the end of epoch k on the val frames: eval.kitti_eval
                                result_dict, the JSON `cmfiou-ref eval --out` writes
     eval_epoch_<k>/<id>.txt    the val predictions (KITTI results files, what `cmfiou-ref eval
-                               --pred-dir` reads; GT: <tree>/training/label_2)
+                               --pred-dir` reads) and eval_epoch_<k>/label_2/<id>.txt the GT they were
+                               evaluated on (--gt-dir): the tree's labels with the objects outside the
+                               config's range as DontCare (detect.labels_in_range)
     loss.png                   loss (per step and a running mean, log scale) and lr against the step
     gt_database.npz            the GT-sampling database (when gt_sampling is on)
     synthetic/                 the generated KITTI tree (synthetic runs)
@@ -112,7 +114,9 @@ LATEST = "checkpoint_latest.npz"
 CURVE_FILE = "loss.png"
 DATABASE_FILE = "gt_database.npz"
 SYNTHETIC_DIR = "synthetic"
+GT_DIR = "label_2"  # in each eval_epoch_<k>/: the GT the epoch was evaluated on (detect.labels_in_range)
 VAL_STREAM_OFFSET = 1_000_000
+TEST_STREAM_OFFSET = 2_000_000  # held-out test scenes (bundled model card, ablations): never trained on
 KILL_ENV = "CMFIOU_TRAIN_KILL"
 KILL_POINTS = ("after_step", "after_log", "ckpt_rename", "between_ckpts", "before_eval")
 MAX_REPLACEMENTS = 20
@@ -505,10 +509,12 @@ def _eval_classes(cfg) -> List[str]:
 def evaluate_val(det, val: ValFrames, pred_dir: str, out_json: str, *, views: bool = False) -> Dict[str, float]:
     """Detect every val frame (frames.frame_to_sample with frames.frame_rng(seed, id), eval-mode forward
     with the Generator [seed, key, 0, 5], detect.post_process), write the KITTI results files into
-    pred_dir, evaluate them against <root>/training/label_2 (eval.files + eval.kitti_eval: the metrics
-    of `cmfiou-ref eval`) and write result_dict as JSON to out_json (atomic). Returns result_dict."""
+    pred_dir, evaluate them against the frames' labels as the detector sees them (detect.labels_in_range:
+    objects outside the config's range are DontCare regions; written to pred_dir/label_2, eval's
+    --gt-dir) with eval.files + eval.kitti_eval (the metrics of `cmfiou-ref eval`) and write
+    result_dict as JSON to out_json (atomic). Returns result_dict."""
     from ..data import kitti
-    from ..detect import post_process, write_kitti_result
+    from ..detect import labels_in_range, post_process, write_kitti_result
     from ..eval.files import load_frames
     from ..eval.kitti_eval import evaluate, result_dict
     from ..frames import frame_rng, frame_to_sample
@@ -526,7 +532,9 @@ def evaluate_val(det, val: ValFrames, pred_dir: str, out_json: str, *, views: bo
         pred = post_process(det, out)[0]
         pred["pred_names"] = np.array([names[int(i) - 1] for i in pred["pred_labels"]], dtype=str).reshape(-1)
         write_kitti_result(os.path.join(pred_dir, f"{fid}.txt"), pred, frame.calib, frame.image.shape[:2])
-    gts, dts = load_frames(os.path.join(val.root, "training", "label_2"), pred_dir, val.ids)
+        kitti.write_label(os.path.join(pred_dir, GT_DIR, f"{fid}.txt"),
+                          labels_in_range(frame.labels, frame.calib, det.cfg), decimals=2)
+    gts, dts = load_frames(os.path.join(pred_dir, GT_DIR), pred_dir, val.ids)
     res = result_dict(evaluate(gts, dts, _eval_classes(det.cfg)))
     kitti.write_split(os.path.join(pred_dir, "frames.txt"), val.ids)  # eval's --split
     atomic_write_text(out_json, json.dumps(res, indent=1, sort_keys=True) + "\n")  # last: the epoch is evaluated
@@ -665,9 +673,10 @@ def _remove_stale_temporaries(run_dir: str) -> None:
         if f.startswith(".") and f.endswith(".tmp") and any(f[1:].startswith(p) for p in ours):
             os.unlink(path)
         elif f.startswith("eval_epoch_") and os.path.isdir(path):
-            for g in os.listdir(path):
-                if g.startswith(".") and g.endswith(".tmp"):
-                    os.unlink(os.path.join(path, g))
+            for d in (path, os.path.join(path, GT_DIR)):
+                for g in os.listdir(d) if os.path.isdir(d) else ():
+                    if g.startswith(".") and g.endswith(".tmp"):
+                        os.unlink(os.path.join(d, g))
 
 
 def train(tc: TrainConfig, resume: bool = False) -> TrainResult:
@@ -869,4 +878,5 @@ def train(tc: TrainConfig, resume: bool = False) -> TrainResult:
 
 __all__ = ["TrainConfig", "TrainResult", "TrainDataset", "ValFrames", "train", "augmentation_plan", "epoch_order",
            "model_rng", "evaluate_val", "gt_database", "read_log", "curve_png", "RUN_FILE", "LOG_FILE", "LATEST",
-           "CURVE_FILE", "SYNTHETIC_DIR", "KILL_ENV", "KILL_POINTS", "VAL_STREAM_OFFSET"]
+           "CURVE_FILE", "SYNTHETIC_DIR", "KILL_ENV", "KILL_POINTS", "VAL_STREAM_OFFSET",
+           "TEST_STREAM_OFFSET"]

@@ -89,6 +89,7 @@ Not covered: test-time views (transform_param), training (target sampling, losse
 
 from __future__ import annotations
 
+import math
 from typing import Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
@@ -363,13 +364,16 @@ def part_sample(parts_feat, xs, ys):
     return F.grid_sample(parts_feat[:, None], grid, align_corners=False)[:, 0, :, 0]
 
 
+MAX_SIZE_CODE = math.log(1000.0 / 16.0)  # cmfiou_ref.models.roi_head.MAX_SIZE_CODE, restated
+
+
 def decode_roi_boxes(reg, rois):
     """generate_predicted_boxes: reg (N, 7) residuals, rois (N, 7) -> (N, 7) LiDAR boxes."""
     dxa, dya, dza, ra = rois[:, 3], rois[:, 4], rois[:, 5], rois[:, 6]
     diag = torch.sqrt(dxa ** 2 + dya ** 2)
     local = torch.stack([reg[:, 0] * diag, reg[:, 1] * diag, reg[:, 2] * dza], dim=-1)
     centre = rotate_points_along_z(local[:, None, :], ra)[:, 0, :] + rois[:, 0:3]
-    dims = torch.exp(reg[:, 3:6]) * rois[:, 3:6]
+    dims = torch.exp(torch.clamp(reg[:, 3:6], max=MAX_SIZE_CODE)) * rois[:, 3:6]  # ours: ResidualCoder has no clamp
     return torch.cat([centre, dims, (reg[:, 6] + ra)[:, None]], dim=-1)
 
 

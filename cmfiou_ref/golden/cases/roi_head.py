@@ -5,7 +5,8 @@ The config (`golden_config`): tiny (cmfiou_ref/configs/tiny.yaml) with narrow Ro
 files stay small (each under 1 MiB with its gradients and bounds): both grid pools GRID_SIZE 2 with
 MLPS [[4, 4], [4, 4]] per source (pooled widths 2^3 * 16 = 128), SHARED_FC / CLS_FC / REG_FC / IOU_FC [16, 16]
 (E = 16, 4 heads of 4), ROI_POINT_POOL.OUTPUT_DIM 16 (point features 16 raw, 2 E = 32 pseudo), PART.IN_CHANNEL 8
-(and the BEV backbone's NUM_UPSAMPLE_FILTERS [4, 4] to match). The structure is tiny's: ROT_NUM 3, cross
+(and the BEV backbone's NUM_UPSAMPLE_FILTERS [4, 4] to match), and the BEV head at stride 8 (PART's
+FEATMAP_STRIDE 1.6 m; stage1.stride8_bev). The structure is tiny's: ROT_NUM 3, cross
 attention, both point pools and the IoU branch on. Parameters are the case's inputs ("seeded weights"): every
 entry a case uses drawn with golden.inputs.bell / Generator.uniform and stored under its upstream state_dict key
 (in/roi_head.<...>), BN running statistics included; the head is built by CPVIOUHead and the entries loaded into
@@ -66,7 +67,7 @@ from ..inputs import bell
 from ..registry import register
 from .box_coder import env_encode
 from .iou3d import env_iou_matrix
-from .stage1 import _env_im2col
+from .stage1 import _env_im2col, stride8_bev
 
 _E = 16
 _HEADS = 4
@@ -75,8 +76,8 @@ _INSIDE = 1e-6  # part grid points at least this far inside [0, W - 1] x [0, H -
 
 
 def golden_config():
-    """tiny with narrow RoI-head widths (module docstring)."""
-    cfg = copy.deepcopy(dict(C.load_config("tiny")))
+    """tiny with narrow RoI-head widths and the stride-8 BEV head (module docstring)."""
+    cfg = stride8_bev(copy.deepcopy(dict(C.load_config("tiny"))))
     rh = cfg["MODEL"]["ROI_HEAD"]
     for k in ("ROI_GRID_POOL", "ROI_GRID_POOL_MM"):
         rh[k]["GRID_SIZE"] = 2

@@ -1,7 +1,8 @@
 """Golden cases of the detector's first stage, one per stage (models.detector), on a `tiny`-derived config.
 
 The config (`golden_config`): tiny (cmfiou_ref/configs/tiny.yaml) on a 6.4 x 6.4 m range (grid 32 x 32 x 40,
-BEV map 4 x 4), the 3D backbone 8 channels wide and raw path only (MM False). Why: 8 channels keep every
+BEV map 4 x 4), the 3D backbone 8 channels wide and raw path only (MM False), the BEV head at stride 8
+(`stride8_bev`: deblocks 1x / 2x, as before tiny moved its head to stride 2). Why: 8 channels keep every
 sparse convolution's feature and input-gradient sums on the fused numba loop (ops.sparse_conv uses BLAS
 from a reduction of 16 channels), so the 3D backbone case is exact (IEEE basic operations in a fixed
 order, bit-identical on any x86-64 CPU); the pseudo path needs the calibration projection, whose numpy
@@ -44,9 +45,21 @@ from ..registry import register
 _WHY = "BLAS GEMM of the 1x1 convs: each element a sum of n products (bias included), any summation order"
 
 
+def stride8_bev(cfg: dict) -> dict:
+    """The BEV head of the golden configs, in place: the deblocks upsample 1x / 2x, so the dense head and
+    PART see the map at stride 8 (1.6 m cells), as upstream's layout (tiny itself upsamples 4x / 8x to
+    stride 2 for training, configs/tiny.yaml; the cases' ops are the same, their files stay small and
+    unchanged)."""
+    cfg["MODEL"]["BACKBONE_2D"]["UPSAMPLE_STRIDES"] = [1, 2]
+    for a in cfg["MODEL"]["DENSE_HEAD"]["ANCHOR_GENERATOR_CONFIG"]:
+        a["feature_map_stride"] = 8
+    cfg["MODEL"]["ROI_HEAD"]["PART"]["FEATMAP_STRIDE"] = 1.6
+    return cfg
+
+
 def golden_config():
-    """tiny on a 6.4 m range, 8-channel raw-only 3D backbone (module docstring)."""
-    cfg = copy.deepcopy(dict(C.load_config("tiny")))
+    """tiny on a 6.4 m range, 8-channel raw-only 3D backbone, stride-8 BEV head (module docstring)."""
+    cfg = stride8_bev(copy.deepcopy(dict(C.load_config("tiny"))))
     cfg["DATA_CONFIG"]["POINT_CLOUD_RANGE"] = [0.0, -3.2, -3.0, 6.4, 3.2, 1.0]
     b3 = cfg["MODEL"]["BACKBONE_3D"]
     b3.update(NUM_FILTERS=[8, 8, 8, 8], OUT_FEATURES=8, MM=False)
