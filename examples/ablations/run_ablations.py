@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import hashlib
 import json
 import math
 import os
@@ -50,14 +49,16 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
+from cmfiou_ref.npz import sha256_file
+from cmfiou_ref.weights.bundle import AP_KEYS
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(os.path.dirname(HERE))
 CLI = [sys.executable, "-m", "cmfiou_ref.cli"]
 FORMAT = "cmfiou-ref-ablations"
 CLASSES = ("Car", "Pedestrian", "Cyclist")
-# KITTI 3D AP R40 at the moderate level, standard overlaps (Car 0.7, Pedestrian / Cyclist 0.5): the paper's metric
-AP_KEYS = {"Car": "Car_3d/moderate_R40", "Pedestrian": "Pedestrian_3d/moderate_R40",
-           "Cyclist": "Cyclist_3d/moderate_R40"}
+# AP_KEYS: KITTI 3D AP R40 at the moderate level, standard overlaps (Car 0.7, Pedestrian / Cyclist 0.5), the
+# paper's metric, as the bundled model's card reports it
 METRIC = "KITTI 3D AP R40, moderate, standard overlaps (Car 0.7, Pedestrian 0.5, Cyclist 0.5), percent"
 
 # name -> (label, the paper rows it stands for); the config is cmfiou_ref/configs/ablations/<name>.yaml
@@ -163,14 +164,6 @@ def describe(name: str) -> Dict[str, Any]:
 # running one variant
 
 
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _read_json(path: str, default=None):
     try:
         with open(path, encoding="utf-8") as f:
@@ -258,7 +251,7 @@ def run_variant(name: str, a) -> Dict[str, Any]:
         if not train_finished(run_dir, a.epochs, a.val):
             raise RuntimeError(f"training ended without {run_dir}/checkpoint_epoch_{a.epochs}.npz")
     ckpt = os.path.join(run_dir, f"checkpoint_epoch_{a.epochs}.npz")
-    sha = _sha256(ckpt)
+    sha = sha256_file(ckpt)
     eval_json = os.path.join(test_dir, "eval.json")
     want = {"ckpt_sha256": sha, "test_frames": a.test_frames, "test_seed": test_seed(a.seed),
             "score_thresh": a.score_thresh}
