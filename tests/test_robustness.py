@@ -261,7 +261,8 @@ def test_summary_table_and_plot_reproduce_the_paper_rows(tmp_path):
 
 def _run_command(out, capsys):
     rc = main(["eval-robustness", "--synthetic", "2", "--seed", "0", "--levels", "point_noise=0.05",
-               "rotate_pseudo=1", "depth_noise=0.3", "--score-thresh", "0", "--out", str(out), "--no-progress"])
+               "rotate_pseudo=1", "depth_noise=0.3", "--score-thresh", "0", "--ckpt", "seeded", "--out", str(out),
+               "--no-progress"])
     return rc, capsys.readouterr()
 
 
@@ -269,7 +270,7 @@ def test_cli_writes_json_md_png(tmp_path, capsys):
     out = tmp_path / "rob"
     rc, cap = _run_command(out, capsys)
     assert rc == 0
-    assert "cmfiou-ref eval-robustness: WARNING: no --ckpt given" in cap.err and "UNTRAINED" in cap.err
+    assert "cmfiou-ref eval-robustness: WARNING: --ckpt seeded" in cap.err and "UNTRAINED" in cap.err
     names = ["clean", "point_noise-0.05", "rotate_pseudo-1", "depth_noise-0.3"]
     for n in names:
         for fid in ("000000", "000001"):

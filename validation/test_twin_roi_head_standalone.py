@@ -140,7 +140,8 @@ def test_part_scores_against_hand_bilinear():
     cfg = _cfg("tiny")
     twin = rh.RoIHeadTwin(cfg["MODEL"]["ROI_HEAD"], rh.model_info_from_config(cfg)).double()
     part = cfg["MODEL"]["ROI_HEAD"]["PART"]
-    H = W = 16
+    pcr = cfg["DATA_CONFIG"]["POINT_CLOUD_RANGE"]
+    H = W = int(round((pcr[3] - pcr[0]) / part["FEATMAP_STRIDE"]))  # tiny's BEV map (its dense head's input)
     a, b, c = 0.3, 0.07, -0.11
     rows, cols = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
     lin = a + b * cols + c * rows

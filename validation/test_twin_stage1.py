@@ -344,6 +344,11 @@ def _bev_inputs(info, c_in, rng, B=2):
     return x, points, gt
 
 
+def _head_stride(cfg):
+    """The dense head's BEV stride in voxels (every anchor class has the same feature_map_stride)."""
+    return int(cfg["MODEL"]["DENSE_HEAD"]["ANCHOR_GENERATOR_CONFIG"][0]["feature_map_stride"])
+
+
 @pytest.mark.parametrize("upstream_mask", [False, True], ids=["mask_ours", "mask_upstream"])
 def test_bev_backbone_and_anchor_head_float64_match_twin(xcheck, upstream_mask):
     """tiny config, batch 2, training mode: BEV features, maps, boxes, mask, losses and every gradient."""
@@ -367,7 +372,7 @@ def test_bev_backbone_and_anchor_head_float64_match_twin(xcheck, upstream_mask):
     f2 = tb(xt)
     cls, box, dirp = th(f2)
     mask = anchor_mask_from_points(points, 2, th.feature_map_size, info["point_cloud_range"],
-                                   np.asarray(info["voxel_size"][:2]) * 8, upstream=upstream_mask)
+                                   np.asarray(info["voxel_size"][:2]) * _head_stride(cfg), upstream=upstream_mask)
     A = th.num_anchors_per_location
     mask_n = mask.reshape(2, -1).repeat_interleave(A, dim=1)
     xcheck.exact("anchor_mask", oh["anchor_mask"], mask_n.numpy())

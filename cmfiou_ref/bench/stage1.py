@@ -193,7 +193,7 @@ def bench_stage1(ctx):
         from validation.twin.head import anchor_mask_from_points
 
         fms = tmod.dense_head.feature_map_size
-        cell = np.asarray(det.model_info["voxel_size"][:2]) * 8
+        cell = np.asarray(det.model_info["voxel_size"][:2]) * det.dense_head.acfg.stride
 
         def t_b3d():
             with torch.no_grad():
