@@ -104,6 +104,11 @@ def _sha(path):
         return hashlib.sha256(f.read()).hexdigest()
 
 
+def _tree(root):
+    """The files below root, relative paths, sorted."""
+    return sorted(os.path.relpath(os.path.join(r, f), root) for r, _, fs in os.walk(root) for f in fs)
+
+
 def _latest_iteration(out):
     """The iteration of checkpoint_latest.npz; 0 before the first checkpoint."""
     path = os.path.join(out, loop.LATEST)
@@ -164,8 +169,9 @@ def test_exact_resume_after_sigkill(small_cfg, reference, tmp_path):
         assert _sha(os.path.join(ref, f)) == _sha(out / f), f
     for e in range(1, EPOCHS + 1):
         d = f"eval_epoch_{e}"
-        assert sorted(os.listdir(os.path.join(ref, d))) == sorted(os.listdir(out / d))
-        for f in os.listdir(os.path.join(ref, d)):
+        mine = _tree(os.path.join(ref, d))
+        assert mine == _tree(str(out / d)) and os.path.join(loop.GT_DIR, "000002.txt") in mine  # predictions + GT
+        for f in mine:
             assert _sha(os.path.join(ref, d, f)) == _sha(out / d / f), (d, f)
 
 
@@ -215,7 +221,9 @@ def test_resume_redoes_missing_epoch_evaluations(reference, small_cfg, tmp_path)
     assert r.steps_run == 0 and r.finished
     for k in (2, EPOCHS):
         assert _sha(out / f"eval_epoch_{k}.json") == _sha(os.path.join(ref, f"eval_epoch_{k}.json"))
-        for f in os.listdir(os.path.join(ref, f"eval_epoch_{k}")):
+        files = _tree(os.path.join(ref, f"eval_epoch_{k}"))
+        assert files == _tree(str(out / f"eval_epoch_{k}"))
+        for f in files:
             assert _sha(out / f"eval_epoch_{k}" / f) == _sha(os.path.join(ref, f"eval_epoch_{k}", f))
 
 
