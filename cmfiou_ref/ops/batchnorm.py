@@ -188,6 +188,45 @@ def _check_running(name, r, c, dtype, writable):
     return r
 
 
+_CUMULATIVE = None
+"""While `cumulative_statistics()` is active: {id(running_mean): (running_mean, n)}, the batches each BN
+has averaged so far (None otherwise: the momentum update)."""
+
+
+def update_running(running_mean, running_var, mean, unbiased, momentum) -> None:
+    """The running statistics' update of one training BN, in place (every BN of the package calls this):
+        running <- (1 - momentum) running + momentum batch      (torch's update), or, inside
+        `cumulative_statistics()`, the n-th batch of this BN since it began (n = 1, 2, ...):
+        running <- running (n - 1) / n + batch / n              (the plain mean of the n batches' statistics).
+    """
+    if _CUMULATIVE is not None:
+        _, n = _CUMULATIVE.get(id(running_mean), (running_mean, 0))
+        _CUMULATIVE[id(running_mean)] = (running_mean, n + 1)  # the array is kept: its id stays unique meanwhile
+        momentum = 1.0 / (n + 1)
+    running_mean[...] = momentum * mean + (1.0 - momentum) * running_mean
+    running_var[...] = momentum * unbiased + (1.0 - momentum) * running_var
+
+
+class cumulative_statistics:
+    """Context manager: every training-mode BN's running statistics become the plain mean of the batch
+    statistics it sees inside the block, the first batch replacing what was there ("precise BN": the
+    population statistics of fixed weights, without the lag of a small momentum; train.precise_bn).
+    Not re-entrant; the momentum update is back on exit."""
+
+    def __enter__(self):
+        global _CUMULATIVE
+        if _CUMULATIVE is not None:
+            raise InputError("cumulative_statistics: already active (not re-entrant)")
+        _CUMULATIVE = {}
+        return self
+
+    def __exit__(self, *exc):
+        global _CUMULATIVE
+        self.counts = {k: n for k, (_, n) in _CUMULATIVE.items()}
+        _CUMULATIVE = None
+        return False
+
+
 _ROWS_AS_VIEW = False
 """Tests only: run rows (N, C) through the image kernels as the (N, C, 1) view (the reference layout
 that the native row kernels must reproduce bit for bit)."""
@@ -217,9 +256,7 @@ def _batch_norm_view(x, weight, bias, running_mean, running_var, training, momen
         if not np.isfinite(var).all():  # finite x whose squared deviations overflow x's dtype
             c = int(np.argmin(np.isfinite(var)))
             raise InputError(f"x: the batch variance of channel {c} overflows {dt} (values too large)")
-        unbiased = var * dt.type(M / (M - 1))
-        running_mean[...] = momentum * mean + (1.0 - momentum) * running_mean
-        running_var[...] = momentum * unbiased + (1.0 - momentum) * running_var
+        update_running(running_mean, running_var, mean, var * dt.type(M / (M - 1)), momentum)
     else:
         if np.any(running_var + eps <= 0):
             raise InputError("running_var: expected running_var + eps > 0")

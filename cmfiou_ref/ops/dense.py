@@ -60,6 +60,7 @@ import numpy as np
 
 from .._jit import njit
 from ..checks import InputError, check_float, check_generator, check_scalar, same_float_dtype
+from .batchnorm import update_running
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -1125,9 +1126,7 @@ def _bn_statistics(stats_fn, args, C, dt, weight, running_mean, running_var, tra
         mean = np.empty(C, dt)
         var = np.empty(C, dt)
         stats_fn(mean, var, *args)
-        unbiased = var * dt.type(M / (M - 1))
-        running_mean[...] = momentum * mean + (1.0 - momentum) * running_mean
-        running_var[...] = momentum * unbiased + (1.0 - momentum) * running_var
+        update_running(running_mean, running_var, mean, var * dt.type(M / (M - 1)), momentum)
     else:
         mean, var = running_mean, running_var
     return mean, (1.0 / np.sqrt(var + dt.type(eps))).astype(dt)
