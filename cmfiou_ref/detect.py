@@ -375,6 +375,14 @@ def labels_in_range(labels, calib, cfg) -> list:
     return out
 
 
+def write_gt_label(path, labels, calib, cfg) -> None:
+    """The GT label file a detector of config `cfg` is evaluated on (`labels_in_range`), atomically: the
+    one writer of `detect` / `eval-robustness` synthetic label_2, the demo's and the training's val GT."""
+    from .data.kitti import write_label
+
+    write_label(os.fspath(path), labels_in_range(labels, calib, cfg), decimals=2)
+
+
 def pred_objects(pred: Mapping[str, np.ndarray], calib, image_shape,
                  class_names: Optional[Sequence[str]] = None) -> list:
     """data.kitti.KittiObject per predicted box (with its score): the lines write_kitti_result writes.
@@ -419,4 +427,4 @@ def write_kitti_result(path, pred: Mapping[str, np.ndarray], calib, image_shape,
 __all__ = ["load_detector", "detect_frame", "post_process", "write_kitti_result", "pred_objects", "kitti_boxes",
            "KittiBoxes", "WeightsInfo", "UntrainedWeightsWarning", "UNTRAINED_WARNING", "weights_info",
            "warn_if_untrained", "config_dict", "config_name", "check_checkpoint_config", "config_differences",
-           "resolve_checkpoint", "SEEDED", "labels_in_range"]
+           "resolve_checkpoint", "SEEDED", "labels_in_range", "write_gt_label"]

@@ -31,10 +31,9 @@ import cv2
 import numpy as np
 
 from cmfiou_ref import frames, viz
-from cmfiou_ref.data import kitti
 from cmfiou_ref.data.calib import range_mask
 from cmfiou_ref.data.dataset import frame_points
-from cmfiou_ref.detect import detect_frame, labels_in_range, load_detector, weights_info, write_kitti_result
+from cmfiou_ref.detect import detect_frame, load_detector, weights_info, write_gt_label, write_kitti_result
 from cmfiou_ref.eval.files import load_frames
 from cmfiou_ref.eval.kitti_eval import evaluate, result_dict
 from cmfiou_ref.models.config import derived
@@ -102,8 +101,7 @@ def run_frames(det, seed, n, out):
         sample = frames.frame_to_sample(det.cfg, frame, rng, points=fp)
         pred = detect_frame(det, sample, rng=rng)
         write_kitti_result(os.path.join(out, "data", f"{fid}.txt"), pred, frame.calib, frame.image.shape[:2])
-        kitti.write_label(os.path.join(out, "label_2", f"{fid}.txt"),
-                          labels_in_range(frame.labels, frame.calib, det.cfg), decimals=2)
+        write_gt_label(os.path.join(out, "label_2", f"{fid}.txt"), frame.labels, frame.calib, det.cfg)
         panels.append(viz.draw_bev(fp.raw[range_mask(fp.raw, pcr)], point_cloud_range=pcr, res=0.05,
                                    boxes=pred["pred_boxes"], scores=pred["pred_scores"], gt_boxes=sample.get("gt_boxes")))
         ids.append(fid)

@@ -55,13 +55,12 @@ def _frame_ap(out_dir, frame, det):
     detect.labels_in_range) with eval.files + eval.kitti_eval, as `cmfiou-ref eval` reads them."""
     import os
 
-    from ..data import kitti
-    from ..detect import labels_in_range
+    from ..detect import write_gt_label
     from ..eval.files import read_frame
     from ..eval.kitti_eval import clean_frame, evaluate
 
     gt_path = os.path.join(out_dir, "label_2", f"{frame.frame_id}.txt")
-    kitti.write_label(gt_path, labels_in_range(frame.labels, frame.calib, det.cfg), decimals=2)
+    write_gt_label(gt_path, frame.labels, frame.calib, det.cfg)
     gt = read_frame(gt_path, need_score=False)
     dt = read_frame(os.path.join(out_dir, "data", f"{frame.frame_id}.txt"), need_score=True)
     classes = [c for c in det.cfg["CLASS_NAMES"] if c in ("Car", "Pedestrian", "Cyclist")]
@@ -81,7 +80,7 @@ def run(args) -> int:
     from ..data.calib import range_mask
     from ..data.dataset import frame_points, inference_points, label_boxes
     from ..data.depth_completion import depth_errors, nearest_fill
-    from ..detect import SEEDED, UNTRAINED_WARNING, detect_frame, load_detector, weights_info, write_kitti_result
+    from ..detect import UNTRAINED_WARNING, detect_frame, load_detector, weights_info, write_kitti_result
     from ..ops.voxelize import voxelize
     from ..train.loop import TEST_STREAM_OFFSET
 
@@ -90,8 +89,7 @@ def run(args) -> int:
     if args.score_thresh is not None and not 0.0 <= args.score_thresh <= 1.0:
         raise ValueError(f"demo: --score-thresh must be in [0, 1], got {args.score_thresh}")
     # the detector first: a bad checkpoint fails before any work or file
-    ckpt = None if args.ckpt is None else (SEEDED if args.ckpt == SEEDED else os.path.abspath(args.ckpt))
-    det = load_detector(DEMO_CONFIG, ckpt)
+    det = load_detector(DEMO_CONFIG, args.ckpt)  # None: the bundled weights; "seeded"; or a file
     info = weights_info(det)
     if not info.trained:
         print(f"cmfiou-ref demo: WARNING: {UNTRAINED_WARNING}", file=sys.stderr, flush=True)

@@ -115,11 +115,9 @@ class DetectJob:
     def write_gt(self, fid: str, frame) -> None:
         """label_2/<id>.txt of a synthetic frame: its ground truth as the detector is evaluated on it
         (detect.labels_in_range: objects outside the config's range are DontCare regions)."""
-        from ..data import kitti
-        from ..detect import labels_in_range
+        from ..detect import write_gt_label
 
-        labels = labels_in_range(frame.labels, frame.calib, self.detector().cfg)
-        kitti.write_label(os.path.join(self.root, "label_2", f"{fid}.txt"), labels, decimals=2)
+        write_gt_label(os.path.join(self.root, "label_2", f"{fid}.txt"), frame.labels, frame.calib, self.detector().cfg)
 
     def outputs(self, fid: str) -> list:
         out = [os.path.join("data", f"{fid}.txt"), os.path.join("vis", f"{fid}_bev.png"),
@@ -246,10 +244,8 @@ def load_weights(args, command: str = NAME):
     if args.score_thresh is not None and not 0.0 <= args.score_thresh <= 1.0:
         raise ValueError(f"{command}: --score-thresh must be in [0, 1], got {args.score_thresh}")
     cfg_arg = args.cfg if args.cfg in CONFIG_NAMES else os.path.abspath(args.cfg)
-    if args.ckpt is None:  # the config's bundled weights, when it has them (an absolute path for the jobs)
-        ckpt = resolve_checkpoint(cfg_arg)
-    else:
-        ckpt = None if args.ckpt == SEEDED else os.path.abspath(args.ckpt)
+    # None: the config's bundled weights when it has them; an absolute path either way, for the jobs
+    ckpt = resolve_checkpoint(cfg_arg, args.ckpt if args.ckpt in (None, SEEDED) else os.path.abspath(args.ckpt))
     det = load_detector(cfg_arg, ckpt or SEEDED, seed=args.weights_seed)
     if not weights_info(det).trained:
         if ckpt is not None:

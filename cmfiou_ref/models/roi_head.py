@@ -119,11 +119,13 @@ def decode_roi_boxes(reg: np.ndarray, rois: np.ndarray):
     if over.any():
         reg = reg.copy()
         reg[:, 3:6][over] = MAX_SIZE_CODE
+    else:
+        over = None
     local, dec = decode_boxes(reg, anchors)
     ry = rois[:, 6]
     out = local.copy()
     out[:, 0:3] = _rotate_z(local[:, 0:3], ry) + rois[:, 0:3]
-    return out, _BoxCache(dec, ry, over if over.any() else None)
+    return out, _BoxCache(dec, ry, over)
 
 
 def decode_roi_boxes_backward(dout: np.ndarray, cache: _BoxCache) -> np.ndarray:

@@ -514,7 +514,7 @@ def evaluate_val(det, val: ValFrames, pred_dir: str, out_json: str, *, views: bo
     --gt-dir) with eval.files + eval.kitti_eval (the metrics of `cmfiou-ref eval`) and write
     result_dict as JSON to out_json (atomic). Returns result_dict."""
     from ..data import kitti
-    from ..detect import labels_in_range, post_process, write_kitti_result
+    from ..detect import post_process, write_gt_label, write_kitti_result
     from ..eval.files import load_frames
     from ..eval.kitti_eval import evaluate, result_dict
     from ..frames import frame_rng, frame_to_sample
@@ -532,8 +532,7 @@ def evaluate_val(det, val: ValFrames, pred_dir: str, out_json: str, *, views: bo
         pred = post_process(det, out)[0]
         pred["pred_names"] = np.array([names[int(i) - 1] for i in pred["pred_labels"]], dtype=str).reshape(-1)
         write_kitti_result(os.path.join(pred_dir, f"{fid}.txt"), pred, frame.calib, frame.image.shape[:2])
-        kitti.write_label(os.path.join(pred_dir, GT_DIR, f"{fid}.txt"),
-                          labels_in_range(frame.labels, frame.calib, det.cfg), decimals=2)
+        write_gt_label(os.path.join(pred_dir, GT_DIR, f"{fid}.txt"), frame.labels, frame.calib, det.cfg)
     gts, dts = load_frames(os.path.join(pred_dir, GT_DIR), pred_dir, val.ids)
     res = result_dict(evaluate(gts, dts, _eval_classes(det.cfg)))
     kitti.write_split(os.path.join(pred_dir, "frames.txt"), val.ids)  # eval's --split
