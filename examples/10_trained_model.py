@@ -11,7 +11,8 @@ What it shows:
 
 Making the bundle again (maintainers; about an hour on 2 cores, resumable):
     python examples/10_trained_model.py --reproduce RUN_DIR [--write-bundle]
-runs the card's training command into RUN_DIR (continued with --resume when RUN_DIR holds a run), then
+runs the card's training commands into RUN_DIR (the first stage, when the card has one, into
+RUN_DIR/pretrain; each continued with --resume when its folder holds a run), then
 `cmfiou-ref detect` + `cmfiou-ref eval` on the card's test scenes, and with --write-bundle writes
 cmfiou_ref/weights/tiny.{npz,json} and tiny_log.jsonl.gz (cmfiou_ref.weights.bundle.write_bundle).
 
@@ -48,6 +49,9 @@ TEST_FRAMES = 200
 
 def print_card(card):
     print(f"bundled model: {card['name']} ({card['checkpoint']}, sha256 {card['checkpoint_sha256'][:12]}...)")
+    if "pretrain" in card:
+        pre = card["pretrain"]
+        print(f"  first stage: {pre['command']}  ({pre['iterations']} iterations, {pre['training_time_s'] / 60:.0f} min)")
     print(f"  trained with: {card['command']}")
     m = card.get("machine", {})
     if "training_time_s" in card:
@@ -109,16 +113,32 @@ def run_frames(det, seed, n, out):
     return result_dict(evaluate(gts, dts, ["Car", "Pedestrian", "Cyclist"])), panels
 
 
-def reproduce(card, run_dir, write):
-    """The card's training command into run_dir (resumed when there), the test detect + eval, the bundle."""
-    cmd = shlex.split(card["command"])
+def _train(command, run_dir, pretrained=None):
+    """One of the card's training commands with --out run_dir (and --pretrained), resumed when run_dir holds a run."""
+    cmd = shlex.split(command)
     cmd[cmd.index("--out") + 1] = run_dir
+    if pretrained is not None:
+        cmd[cmd.index("--pretrained") + 1] = pretrained
     if os.path.exists(os.path.join(run_dir, "run.json")):
         cmd.append("--resume")
     print("running:", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
+
+
+def _last_epoch(run_dir):
     epochs = json.load(open(os.path.join(run_dir, "run.json"), encoding="utf-8"))["settings"]["epochs"]
-    ck = os.path.join(run_dir, f"checkpoint_epoch_{epochs}.npz")
+    return os.path.join(run_dir, f"checkpoint_epoch_{epochs}.npz")
+
+
+def reproduce(card, run_dir, write):
+    """The card's training commands into run_dir (the first stage into run_dir/pretrain when the card has one;
+    each resumed when there), the test detect + eval, the bundle."""
+    pre_dir = None
+    if "pretrain" in card:
+        pre_dir = os.path.join(run_dir, "pretrain")
+        _train(card["pretrain"]["command"], pre_dir)
+    _train(card["command"], run_dir, _last_epoch(pre_dir) if pre_dir else None)
+    ck = _last_epoch(run_dir)
     test_dir = os.path.join(run_dir, "test")
     det_cmd = ["cmfiou-ref", "detect", "--synthetic", str(TEST_FRAMES), "--seed", str(TEST_SEED), "--ckpt", ck,
                "--out", test_dir, "--no-progress"]
@@ -135,8 +155,10 @@ def reproduce(card, run_dir, write):
 
         test = {"frames": TEST_FRAMES, "stream_seed": TEST_SEED, "detect": " ".join(det_cmd[:-5] + ["--ckpt", "CKPT"]),
                 "eval": "cmfiou-ref eval --gt-dir OUT/label_2 --pred-dir OUT/data --split OUT/frames.txt"}
+        pre = card.get("pretrain")
         new = write_bundle(run_dir, card["name"], command=card["command"], test_eval=os.path.join(test_dir, "eval.json"),
-                           test=test)
+                           test=test, notes=card.get("notes"), pretrain_run=pre_dir,
+                           pretrain_command=pre["command"] if pre else None)
         print("wrote the bundle:", new["checkpoint"], new["checkpoint_sha256"][:12])
 
 

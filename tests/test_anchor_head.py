@@ -292,3 +292,19 @@ def test_anchor_mask_matches_the_brute_force_rule(upstream):
     pts[:3, 1:3] = [[0.5, -22.0], [36.9, 22.4], [0.2, 10.0]]  # the first coarse row / column: wrap-around
     got = anchor_mask_cells(pts, B, (nx, ny), r, (1.0, 1.0), upstream=upstream)
     np.testing.assert_array_equal(got, _mask_brute_force(pts, B, nx, ny, r, 1.0, upstream))
+
+
+def test_wild_size_codes_decode_finite_and_get_no_gradient():
+    """A size code far above ops.box_coder.MAX_SIZE_CODE (110: an RPN with lagging BN statistics) decodes to a
+    finite box 62.5x its anchor instead of an overflow error, and the gradient through that code is 0."""
+    from cmfiou_ref.ops.box_coder import MAX_SIZE_CODE
+
+    _, h = _head()
+    box = np.zeros((2, 3, 4, 42))
+    box[0, 1, 2, 3] = 110.0  # anchor (y 1, x 2), first anchor of the cell, dx code
+    boxes, cache = h.generate_predicted_boxes(box, np.zeros((2, 3, 4, 12)))
+    assert np.isfinite(boxes).all()
+    n = (1 * 4 + 2) * 6
+    assert boxes[0, n, 3] == pytest.approx(np.exp(MAX_SIZE_CODE) * h.anchors_flat[n, 3])
+    dc, over = cache
+    assert over.sum() == 1 and over[n, 0]

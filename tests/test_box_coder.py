@@ -95,3 +95,27 @@ def test_decode_overflow_raises(dtype):
         decode_boxes(enc, a)
     enc[1, 4] = 80.0 if dtype == np.float32 else 700.0  # large but representable
     assert np.isfinite(decode_boxes(enc, a)[0]).all()
+
+
+def test_clamp_size_codes_and_its_backward():
+    """Size codes above MAX_SIZE_CODE = log(1000 / 16) are clamped before exp (a decoded box at most 62.5x its
+    anchor); the rest, and everything when nothing is over, pass unchanged (the same array); the backward
+    zeroes exactly the clamped codes' gradient."""
+    from cmfiou_ref.ops.box_coder import MAX_SIZE_CODE, clamp_size_codes, clamp_size_codes_backward
+
+    assert MAX_SIZE_CODE == pytest.approx(np.log(62.5))
+    enc = np.zeros((3, 7), np.float32)
+    same, over = clamp_size_codes(enc)
+    assert same is enc and over is None
+    enc[1, 4] = 110.0  # a lagging-BN RPN code: exp overflows float32
+    enc[2, 3] = MAX_SIZE_CODE  # at the bound: kept
+    out, over = clamp_size_codes(enc)
+    assert out is not enc and enc[1, 4] == 110.0  # the input is not modified
+    assert out[1, 4] == np.float32(MAX_SIZE_CODE) and out[2, 3] == enc[2, 3]
+    assert over.tolist() == [[False] * 3, [False, True, False], [False] * 3]
+    anchors = np.tile(np.array([[0, 0, 0, 3.9, 1.6, 1.56, 0]], np.float32), (3, 1))
+    boxes, _ = decode_boxes(out, anchors)
+    assert np.isfinite(boxes).all() and boxes[1, 4] == pytest.approx(62.5 * 1.6, rel=1e-6)
+    g = clamp_size_codes_backward(np.ones((3, 7)), over)
+    assert g[1, 4] == 0 and g.sum() == 20
+    assert clamp_size_codes_backward(np.ones((3, 7)), None).sum() == 21

@@ -53,7 +53,7 @@ MODEL:
 EPOCHS = 4
 STEPS = 2 * EPOCHS
 ARGS = ["--synthetic", "2", "--val", "1", "--epochs", str(EPOCHS), "--batch-size", "1", "--steps-per-ckpt", "3",
-        "--max-points", "2000", "--max-points-mm", "2000", "--seed", "0", "--no-progress"]
+        "--max-points", "2000", "--max-points-mm", "2000", "--precise-bn", "1", "--seed", "0", "--no-progress"]
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def small_cfg(tmp_path_factory):
 
 def _tc(cfg, out, **kw):
     base = dict(out=str(out), cfg=cfg, synthetic=2, val=1, epochs=EPOCHS, batch_size=1, steps_per_ckpt=3,
-                max_points=2000, max_points_mm=2000, seed=0, progress=False)
+                max_points=2000, max_points_mm=2000, seed=0, precise_bn=1, progress=False)
     base.update(kw)
     return loop.TrainConfig(**base)
 
@@ -205,22 +205,36 @@ def test_run_dir_log_and_checkpoint_contents(small_cfg, reference):
 
     det = load_detector(small_cfg, os.path.join(ref, "checkpoint_epoch_1.npz"))
     assert det.weights_info.trained
+    # model_epoch_<k>.npz, the evaluated weights: the epoch's parameters with precise-BN running statistics
+    for k in range(1, EPOCHS + 1):
+        m = load_checkpoint(os.path.join(ref, f"model_epoch_{k}.npz"))
+        c = load_checkpoint(os.path.join(ref, f"checkpoint_epoch_{k}.npz"))
+        assert m.header["extra"]["precise_bn"]["batches"] == 1 and m.header["epoch"] == k
+        assert sorted(m.params) == sorted(c.params)
+        stats = [n for n in c.params if n.endswith(("running_mean", "running_var"))]
+        assert stats and any(not np.array_equal(m.params[n], c.params[n]) for n in stats)
+        for n in c.params:
+            if not n.endswith(("running_mean", "running_var")):
+                assert np.array_equal(m.params[n], c.params[n]), n
+    assert load_detector(small_cfg, os.path.join(ref, f"model_epoch_{EPOCHS}.npz")).weights_info.trained
 
 
 def test_resume_redoes_missing_epoch_evaluations(reference, small_cfg, tmp_path):
     """A run killed after an epoch's checkpoints and before its evaluation (kill point before_eval): the
-    resume evaluates that epoch, from the live weights (latest is that epoch end) or from its
-    checkpoint_epoch_<k>.npz (an earlier epoch), and the files equal the uninterrupted run's."""
+    resume evaluates that epoch from its checkpoint_epoch_<k>.npz (precise BN included), and the files
+    equal the uninterrupted run's."""
     ref, _ = reference
     out = tmp_path / "run"
     shutil.copytree(ref, out)
     for k in (2, EPOCHS):
         os.unlink(out / f"eval_epoch_{k}.json")
+        os.unlink(out / f"model_epoch_{k}.npz")
         shutil.rmtree(out / f"eval_epoch_{k}")
     r = loop.train(_tc(small_cfg, out), resume=True)
     assert r.steps_run == 0 and r.finished
     for k in (2, EPOCHS):
         assert _sha(out / f"eval_epoch_{k}.json") == _sha(os.path.join(ref, f"eval_epoch_{k}.json"))
+        assert _sha(out / f"model_epoch_{k}.npz") == _sha(os.path.join(ref, f"model_epoch_{k}.npz"))
         files = _tree(os.path.join(ref, f"eval_epoch_{k}"))
         assert files == _tree(str(out / f"eval_epoch_{k}"))
         for f in files:
@@ -323,8 +337,8 @@ def test_bad_arguments_are_named_errors(small_cfg, reference, tmp_path, capsys):
 
 
 def test_write_bundle_of_a_finished_run(small_cfg, reference, tmp_path):
-    """cmfiou_ref.weights.bundle.write_bundle: params-only checkpoint (the last epoch's arrays, its config
-    and iteration), the gzipped log (reproducible bytes) and the model card with the val curve and the
+    """cmfiou_ref.weights.bundle.write_bundle: params-only checkpoint (the last epoch's evaluated arrays,
+    model_epoch_<E>.npz: precise-BN statistics; its config and iteration), the gzipped log (reproducible bytes) and the model card with the val curve and the
     test AP of a given eval JSON; the checkpoint loads into detect as trained weights."""
     import gzip
 
@@ -337,7 +351,8 @@ def test_write_bundle_of_a_finished_run(small_cfg, reference, tmp_path):
     card = write_bundle(ref, "small", command="cmfiou-ref train --cfg small.yaml ...", test_eval=str(test_eval),
                         test={"frames": 1, "stream_seed": loop.TEST_STREAM_OFFSET}, out_dir=str(tmp_path / "w"))
     ck = load_checkpoint(str(tmp_path / "w" / "small.npz"))
-    last = load_checkpoint(os.path.join(ref, f"checkpoint_epoch_{EPOCHS}.npz"))
+    last = load_checkpoint(os.path.join(ref, f"model_epoch_{EPOCHS}.npz"))
+    assert card["precise_bn"]["batches"] == 1
     assert ck.optim_arrays == {} and ck.header["iteration"] == last.header["iteration"] == STEPS
     assert ck.header["config"] == last.header["config"] and list(ck.params) == list(last.params)
     for k, v in last.params.items():
@@ -356,3 +371,55 @@ def test_write_bundle_of_a_finished_run(small_cfg, reference, tmp_path):
     write_bundle(ref, "small", command=card["command"], out_dir=str(tmp_path / "w2"))
     assert (tmp_path / "w2" / "small_log.jsonl.gz").read_bytes() == gz
     assert _sha(tmp_path / "w2" / "small.npz") == card["checkpoint_sha256"]
+
+
+def test_first_stage_run_then_pretrained_whole_run(small_cfg, reference, tmp_path):
+    """--stage dense_head trains the first stage alone (its checkpoint holds exactly the first stage's keys,
+    its epoch evaluation runs on the dense head's boxes); --pretrained initialises a whole detector from it:
+    every first-stage array is the checkpoint's, the RoI head keeps its seeded values, and the run.json
+    records the checkpoint and its sha256. Bad values are named errors, before anything is written."""
+    from cmfiou_ref.checks import InputError
+    from cmfiou_ref.train.checkpoint import CheckpointError
+
+    ref, _ = reference
+    cfg = load_config(small_cfg)
+    s1 = tmp_path / "s1"
+    r = loop.train(_tc(small_cfg, s1, epochs=2, stage="dense_head"))
+    assert r.finished and r.iteration == 4
+    ck = load_checkpoint(r.checkpoint)
+    first = build_detector(cfg, seed=0, to_stage="dense_head")
+    assert sorted(ck.params) == sorted(first.params.names())
+    assert not any(k.startswith("roi_head.") for k in ck.params)
+    assert os.path.exists(os.path.join(str(s1), "eval_epoch_2.json"))
+
+    det = build_detector(cfg, seed=0)
+    seeded = {k: det.params[k].copy() for k in det.params.names()}
+    n = loop.load_pretrained(det, r.checkpoint, cfg)
+    assert n == len(ck.params)
+    for k in det.params.names():
+        want = ck.params[k] if k in ck.params else seeded[k]
+        assert np.array_equal(det.params[k], want), k
+    assert any(not np.array_equal(ck.params[k], seeded[k]) for k in ck.params)  # it did train
+
+    s2 = tmp_path / "s2"
+    r2 = loop.train(_tc(small_cfg, s2, pretrained=r.checkpoint, max_steps=1))
+    assert r2.iteration == 1
+    run = json.loads((s2 / loop.RUN_FILE).read_text())
+    assert run["settings"]["pretrained"] == os.path.abspath(r.checkpoint)
+    assert run["pretrained_sha256"] == _sha(r.checkpoint)
+    from cmfiou_ref.weights.bundle import write_bundle
+
+    card = write_bundle(str(s2), "small", command="cmfiou-ref train ... --pretrained S1", checkpoint=r2.checkpoint,
+                        out_dir=str(tmp_path / "w"), pretrain_run=str(s1), pretrain_command="cmfiou-ref train --stage ...")
+    assert card["pretrain"]["iterations"] == 4 and card["pretrain"]["checkpoint_sha256"] == _sha(r.checkpoint)
+    assert card["pretrain"]["val_curve"][-1]["epoch"] == 2 and card["iterations"] == 1
+    assert (tmp_path / "w" / "small_pretrain_log.jsonl.gz").exists()
+
+    with pytest.raises(InputError, match="stage: expected one of dense_head"):
+        loop.train(_tc(small_cfg, tmp_path / "x", stage="rpn"))
+    with pytest.raises(FileNotFoundError, match="pretrained: .*nope.npz: no such checkpoint file"):
+        loop.train(_tc(small_cfg, tmp_path / "x", pretrained=str(tmp_path / "nope.npz")))
+    with pytest.raises(CheckpointError, match="config differs"):  # a checkpoint of another config
+        loop.load_pretrained(build_detector(load_config("tiny"), seed=0, to_stage="dense_head"), r.checkpoint,
+                             load_config("tiny"))
+    assert not os.path.exists(tmp_path / "x")

@@ -1,6 +1,6 @@
 """`cmfiou-ref train --out RUN_DIR (--data DIR | --synthetic N [--val V]) [--cfg CFG] [--epochs E]
-[--batch-size B] [--seed S] [--steps-per-ckpt K] [--max-steps N] [--resume] [--no-progress]`: train the
-detector on the CPU (cmfiou_ref.train.loop: the run directory's layout, exact resume, the randomness).
+[--batch-size B] [--seed S] [--steps-per-ckpt K] [--max-steps N] [--resume] [--no-progress]
+[--stage dense_head] [--pretrained CKPT]`: train the detector on the CPU (cmfiou_ref.train.loop: the run directory's layout, exact resume, the randomness).
 
 A run killed at any point (SIGKILL included) continues with `--resume` (same --out and settings) to the
 bit-identical parameters, optimiser state and log of an uninterrupted run; `--max-steps N` stops after
@@ -39,6 +39,17 @@ def add_arguments(p):
                    help="keep at most N raw points of each frame (a fixed random subset: small, fast CI runs)")
     p.add_argument("--max-points-mm", type=int, default=None, metavar="N",
                    help="keep at most N pseudo points of each frame (likewise)")
+    p.add_argument("--stage", default=None, choices=["dense_head"],
+                   help="train the first stage alone (backbones and the RPN, up to the dense head): about a tenth "
+                        "of a whole-detector step; its checkpoint then initialises a whole run via --pretrained")
+    p.add_argument("--pretrained", default=None, metavar="CKPT",
+                   help="initialise the detector from the parameters of this cmfiou-ref checkpoint that it has "
+                        "(OpenPCDet's --pretrained_model; e.g. a --stage dense_head run's checkpoint); the rest "
+                        "keep their seeded values, the optimiser starts afresh")
+    p.add_argument("--precise-bn", type=int, default=None, metavar="N",
+                   help="before each epoch evaluation, recompute the BN statistics of the epoch's weights over N "
+                        "training batches (precise BN; written as model_epoch_<k>.npz, what is evaluated; default "
+                        "16; 0: evaluate the running statistics of checkpoint_epoch_<k>.npz)")
     p.add_argument("--val-views", action="store_true",
                    help="evaluate with the config's ROT_NUM test-time views (as detect --views)")
 
@@ -58,7 +69,9 @@ def run(args) -> int:
                      val=(2 if args.val is None else args.val) if args.synthetic is not None else 0, epochs=args.epochs,
                      batch_size=args.batch_size, seed=args.seed, steps_per_ckpt=args.steps_per_ckpt,
                      max_steps=args.max_steps, progress=not args.no_progress, max_points=args.max_points,
-                     max_points_mm=args.max_points_mm, val_views=args.val_views)
+                     max_points_mm=args.max_points_mm, val_views=args.val_views,
+                     stage=args.stage, pretrained=args.pretrained,
+                     **({} if args.precise_bn is None else {"precise_bn": args.precise_bn}))
     r = train(tc, resume=args.resume)
     state = "finished" if r.finished else "stopped at --max-steps (continue with --resume)"
     speed = (f"; {r.seconds_per_step:.2f} s / iteration, {r.frames_per_second:.2f} frames / s"

@@ -70,7 +70,8 @@ from ..nn import init
 from ..nn.params import Scope
 from ..ops import dense as D
 from ..ops import losses as L
-from ..ops.box_coder import decode_boxes, decode_boxes_backward, decode_direction, direction_targets
+from ..ops.box_coder import (clamp_size_codes, clamp_size_codes_backward, decode_boxes, decode_boxes_backward,
+                             decode_direction, direction_targets)
 from . import targets as T
 from .proposal import nms_section, proposal_layer
 from .stage import Stage
@@ -203,7 +204,7 @@ def build_anchors(acfg: AnchorConfig, feature_map_size, point_cloud_range):
 
 class HeadCache(NamedTuple):
     conv: Any  # conv1x1 cache of the stacked 1x1 convolutions
-    decode: Any  # DecodeCache of batch_box_preds
+    decode: Any  # (DecodeCache of batch_box_preds, the clamped size codes' mask or None)
     shape: tuple  # (B, H, W)
     targets: Optional[Dict[str, np.ndarray]]  # training: box_cls_labels, box_reg_targets, dir_targets (B, N, ·)
 
@@ -317,12 +318,13 @@ class AnchorHeadSingle(Stage):
         N = self.anchors_flat.shape[0]
         enc = box_preds.reshape(B * N, 7)
         anchors = np.broadcast_to(self.anchors_flat.astype(self.dtype), (B, N, 7)).reshape(B * N, 7)
+        enc, over = clamp_size_codes(enc)  # ours, as the RoI head's decode (ops.box_coder.MAX_SIZE_CODE)
         boxes, dc = decode_boxes(enc, anchors)
         dir_labels = np.argmax(dir_cls_preds.reshape(B * N, self.num_dir_bins), axis=1)  # ties: lowest bin
         boxes = boxes.copy()
         boxes[:, 6] = decode_direction(boxes[:, 6], dir_labels, self.dir_offset, self.dir_limit_offset,
                                        self.num_dir_bins)
-        return boxes.reshape(B, N, 7), dc
+        return boxes.reshape(B, N, 7), (dc, over)
 
     def _check_x(self, x):
         nx, ny = self.feature_map_size
@@ -407,7 +409,9 @@ class AnchorHeadSingle(Stage):
         if g is not None:
             g = check_float("d batch_box_preds", g, shape=(B, H * W * A, 7), dtype=dt)
             # forward: boxes = decode(box_preds); heading += a piecewise-constant shift (derivative 1)
-            parts[1] = parts[1] + decode_boxes_backward(g.reshape(-1, 7), cache.decode).reshape(B, H, W, s1)
+            dc, over = cache.decode
+            denc = clamp_size_codes_backward(decode_boxes_backward(g.reshape(-1, 7), dc), over)
+            parts[1] = parts[1] + denc.reshape(B, H, W, s1)
         dmaps = np.ascontiguousarray(np.concatenate(parts, axis=3).transpose(0, 3, 1, 2))
         dx, dw, db = D.conv1x1_backward(dmaps, cache.conv)
         o = 0

@@ -69,7 +69,8 @@ from ..ops import dense as D
 from ..ops import losses as L
 from ..ops.attention import cross_attention, cross_attention_backward, default_inv_freq
 from ..ops.batchnorm import batch_norm2d, batch_norm_backward
-from ..ops.box_coder import decode_boxes, decode_boxes_backward, encode_boxes
+from ..ops.box_coder import (MAX_SIZE_CODE, clamp_size_codes, clamp_size_codes_backward, decode_boxes,  # noqa: F401
+                             decode_boxes_backward, encode_boxes)
 from ..ops.interp import bilinear_sample, bilinear_sample_backward
 from ..ops.iou_loss import bb_loss_reduced, bb_loss_reduced_backward, iou3d_loss
 from . import targets as T
@@ -103,24 +104,12 @@ class _BoxCache(NamedTuple):
     over: Optional[np.ndarray]  # (N, 3) bool: the size codes MAX_SIZE_CODE clamped, None when none was
 
 
-MAX_SIZE_CODE = math.log(1000.0 / 16.0)
-"""Upper clamp of the size codes (dx, dy, dz)t before exp in `decode_roi_boxes` (ours; upstream has none):
-a refined box at most 62.5 times its roi's size (mmdetection's wh_ratio_clip bound). A wild regression
-of a barely trained model (seen at epoch 1 on tiny: size codes of 30, then 8000 on the next iteration's
-absurd rois) otherwise overflows exp; below the bound the decode is upstream's, bit for bit."""
-
-
 def decode_roi_boxes(reg: np.ndarray, rois: np.ndarray):
     """Global boxes (N, 7) from rcnn_reg (N, 7) and rois (N, 7) (upstream generate_predicted_boxes; size
     codes clamped at MAX_SIZE_CODE)."""
     anchors = rois.copy()
     anchors[:, 0:3] = 0
-    over = reg[:, 3:6] > MAX_SIZE_CODE
-    if over.any():
-        reg = reg.copy()
-        reg[:, 3:6][over] = MAX_SIZE_CODE
-    else:
-        over = None
+    reg, over = clamp_size_codes(reg)
     local, dec = decode_boxes(reg, anchors)
     ry = rois[:, 6]
     out = local.copy()
@@ -132,11 +121,7 @@ def decode_roi_boxes_backward(dout: np.ndarray, cache: _BoxCache) -> np.ndarray:
     dlocal = dout.copy()
     # forward: centre = R(ry) local_centre + roi_xyz  ->  d local = R(ry)^T d centre = R(-ry) d centre
     dlocal[:, 0:3] = _rotate_z(dout[:, 0:3], -cache.ry)
-    dreg = decode_boxes_backward(dlocal, cache.dec)
-    if cache.over is not None:
-        # forward: t' = min(t, MAX_SIZE_CODE): no gradient through the clamped codes
-        dreg[:, 3:6][cache.over] = 0
-    return dreg
+    return clamp_size_codes_backward(decode_boxes_backward(dlocal, cache.dec), cache.over)
 
 
 def canonical_targets(rois: np.ndarray, gt: np.ndarray) -> np.ndarray:

@@ -112,6 +112,33 @@ def encode_boxes(boxes: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     return out
 
 
+MAX_SIZE_CODE = float(np.log(1000.0 / 16.0))
+"""Upper clamp of the size codes (dx, dy, dz)t before exp in the heads' decodes (ours; upstream has none):
+a decoded box at most 62.5 times its anchor's or roi's size (mmdetection's wh_ratio_clip bound). A wild
+regression of a barely trained model (seen at epoch 1 on tiny: RoI size codes of 30, then 8000 on the next
+iteration's absurd rois; RPN size codes of 110 with lagging BN statistics) otherwise overflows exp; below
+the bound the decode is upstream's, bit for bit."""
+
+
+def clamp_size_codes(encodings: np.ndarray):
+    """(encodings with the size codes min(t, MAX_SIZE_CODE), over (N, 3) bool or None when none was
+    clamped): the input itself when nothing is clamped, else a copy. Backward: zero the gradient of the
+    clamped codes (`clamp_size_codes_backward`)."""
+    over = encodings[:, 3:6] > MAX_SIZE_CODE
+    if not over.any():
+        return encodings, None
+    out = encodings.copy()
+    out[:, 3:6][over] = MAX_SIZE_CODE
+    return out, over
+
+
+def clamp_size_codes_backward(dencodings: np.ndarray, over) -> np.ndarray:
+    """forward: t' = min(t, MAX_SIZE_CODE): no gradient through the clamped codes (in place; returned)."""
+    if over is not None:
+        dencodings[:, 3:6][over] = 0
+    return dencodings
+
+
 def decode_boxes(encodings: np.ndarray, anchors: np.ndarray):
     """Boxes (N, 7) from encodings (N, 7) and anchors (N, 7); returns (boxes, cache)."""
     encodings = check_float("encodings", encodings, shape=(None, 7))

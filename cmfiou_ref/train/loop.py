@@ -16,6 +16,17 @@ The schedule's total is epochs x steps_per_epoch, steps_per_epoch = ceil(train f
 early (after that many iterations in all, counted over every resume) without changing the schedule,
 so a run trained in pieces equals one trained at once.
 
+Two-phase training: `stage="dense_head"` (`--stage dense_head`) builds and trains the first stage alone
+(models.build_detector to_stage: backbones, BEV, RPN; the RPN loss only; its checkpoints hold exactly
+those keys, its epoch evaluation scores the dense head's boxes). `pretrained=CKPT` (`--pretrained`,
+OpenPCDet's --pretrained_model) then initialises a whole detector from the checkpoint's arrays that it
+has (`load_pretrained`: same config, same shapes; the RoI head keeps its seeded values; the optimiser,
+schedule and Generators start afresh; run.json records the file and its sha256, and a resume must
+match them). Why: on `tiny` a first-stage step costs about a fifth of a whole-detector step, and with
+the whole detector from the start the RoI head's losses (rcnn gradients 10^3 to 10^4 times the RPN's at
+initialisation, clipped together at GRAD_NORM_CLIP) dominate the shared backbone's updates, so the RPN
+learns slowly and the RoI head trains on poor proposals.
+
 Frames: `data` = a KITTI tree (DIR/training/..., DIR/ImageSets/train.txt and, for the evaluation,
 val.txt), or `synthetic` = N: the built-in generator (data.synthetic) writes a KITTI tree into
 RUN_DIR/synthetic/: train ids 000000..N-1 are frames 0..N-1 of scene stream `seed`, val ids N..N+V-1
@@ -137,7 +148,10 @@ _NOT_IMPLEMENTED_AUG = ("da_sampling", "random_local_trans", "random_local_pyram
 # Settings a resume must share with the run it continues (max_steps, progress, cache_points and
 # steps_per_ckpt change when and how it runs, not what it computes).
 _RUN_FIELDS = ("data", "synthetic", "val", "epochs", "batch_size", "seed", "max_points", "max_points_mm",
-               "val_views", "dtype")
+               "val_views", "dtype", "stage", "pretrained", "precise_bn")
+PRECISE_BN_BATCHES = 16  # TrainConfig.precise_bn's default: training batches per epoch-end recalibration
+_PRECISE_BN_EPOCH = 1_000_000  # the dataset epochs of the recalibration batches: never a training epoch
+STAGES = ("dense_head",)  # TrainConfig.stage: the stage a first-stage run ends at (models.build_detector to_stage)
 
 
 @dataclasses.dataclass
@@ -160,6 +174,9 @@ class TrainConfig:
     cache_points: Optional[bool] = None   # cache each frame's points in memory (default: synthetic runs)
     val_views: bool = False               # evaluate with the ROT_NUM test-time views (detect --views)
     dtype: str = "float32"                # parameter dtype: float32 or float64
+    stage: Optional[str] = None           # "dense_head": train the first stage alone (None: the whole detector)
+    pretrained: Optional[str] = None      # a checkpoint whose parameters (those the detector has) initialise it
+    precise_bn: int = PRECISE_BN_BATCHES  # batches of the epoch-end BN recalibration (0: running statistics)
 
     def checked(self) -> "TrainConfig":
         """A copy with paths made absolute; InputError naming the field for a bad value."""
@@ -174,7 +191,8 @@ class TrainConfig:
             c.data = os.path.abspath(os.fspath(c.data))
             c.val = 0  # the val frames of a KITTI tree are its ImageSets/val.txt
         for name, low in (("synthetic", 1), ("val", 0), ("epochs", 1), ("batch_size", 1), ("steps_per_ckpt", 1),
-                          ("max_steps", 1), ("max_points", 1), ("max_points_mm", 1), ("seed", 0)):
+                          ("max_steps", 1), ("max_points", 1), ("max_points_mm", 1), ("seed", 0),
+                          ("precise_bn", 0)):
             v = getattr(c, name)
             if v is None:
                 continue
@@ -183,6 +201,12 @@ class TrainConfig:
             setattr(c, name, int(v))
         if c.dtype not in ("float32", "float64"):
             raise InputError(f"dtype: expected 'float32' or 'float64', got {c.dtype!r}")
+        if c.stage is not None and c.stage not in STAGES:
+            raise InputError(f"stage: expected one of {', '.join(STAGES)} (or None: the whole detector), got {c.stage!r}")
+        if c.pretrained is not None:
+            c.pretrained = os.path.abspath(os.fspath(c.pretrained))
+            if not os.path.isfile(c.pretrained):
+                raise FileNotFoundError(f"pretrained: {c.pretrained}: no such checkpoint file")
         return c
 
 
@@ -621,7 +645,36 @@ def _run_record(tc: TrainConfig, cfg_json: dict, plan: dict, train_ids, val_ids,
     return {"format": RUN_FORMAT, "format_version": RUN_FORMAT_VERSION,
             "settings": {k: getattr(tc, k) for k in _RUN_FIELDS}, "config": cfg_json,
             "train_ids": list(train_ids), "val_ids": list(val_ids), "steps_per_epoch": steps_per_epoch,
-            "total_steps": total, "augmentations": plan["applied"], "augmentations_skipped": plan["skipped"]}
+            "total_steps": total, "augmentations": plan["applied"], "augmentations_skipped": plan["skipped"],
+            "pretrained_sha256": _sha256(tc.pretrained) if tc.pretrained else None}
+
+
+def _sha256(path: str) -> str:
+    from ..npz import sha256_file
+
+    return sha256_file(path)
+
+
+def load_pretrained(det, path: str, cfg) -> int:
+    """Initialise det from the parameters of checkpoint `path` that det has (OpenPCDet's --pretrained_model;
+    e.g. a first-stage run's weights for the whole detector): every such key must have det's shape, the
+    checkpoint's config must build the same detector (detect.check_checkpoint_config), and at least one key
+    must match. Keys det lacks are ignored; det's keys the checkpoint lacks keep their seeded values.
+    Returns the number of arrays loaded; CheckpointError naming the file and key otherwise."""
+    from ..detect import check_checkpoint_config
+    from .checkpoint import CheckpointError, load_checkpoint
+
+    ck = load_checkpoint(path)
+    check_checkpoint_config(path, ck.header.get("config"), cfg)
+    names = set(det.params.names())
+    state = {k: v for k, v in ck.params.items() if k in names}
+    if not state:
+        raise CheckpointError(f"{path}: no parameter of the checkpoint is one of the detector's")
+    problems = det.params.check_state_dict(state, strict=False, cast=True)
+    if problems:
+        raise CheckpointError(f"{path}: pretrained weights do not fit the detector:\n  " + "\n  ".join(problems[:20]))
+    det.params.load_state_dict(state, strict=False, cast=True)
+    return len(state)
 
 
 def _check_resumable(run_dir: str, record: dict) -> None:
@@ -635,7 +688,7 @@ def _check_resumable(run_dir: str, record: dict) -> None:
         raise InputError(f"resume: {path}: unreadable ({e})") from None
     if not isinstance(old, dict) or old.get("format") != RUN_FORMAT:
         raise InputError(f"resume: {path} is not a cmfiou-ref training run")
-    for key in ("settings", "config", "train_ids", "val_ids", "steps_per_epoch", "total_steps"):
+    for key in ("settings", "config", "train_ids", "val_ids", "steps_per_epoch", "total_steps", "pretrained_sha256"):
         a, b = old.get(key), record[key]
         if a == b:
             continue
@@ -710,7 +763,11 @@ def train(tc: TrainConfig, resume: bool = False) -> TrainResult:
     steps_per_epoch = -(-len(train_ids) // B)
     total = epochs * steps_per_epoch
     record = _run_record(tc, cfg_json, plan, train_ids, val_ids, steps_per_epoch, total)
-    det = build_detector(cfg, seed=tc.seed, dtype=np.dtype(tc.dtype))
+    det = build_detector(cfg, seed=tc.seed, dtype=np.dtype(tc.dtype), to_stage=tc.stage)
+    if tc.pretrained and not resume:  # a resume takes every parameter from its checkpoint
+        n_loaded = load_pretrained(det, tc.pretrained, cfg)
+        print(f"cmfiou-ref train: {n_loaded} of {len(det.params.names())} parameter arrays from {tc.pretrained}",
+              flush=True)
     opt = _total_steps_schedule(det, cfg, total, steps_per_epoch, epochs)  # refuses too short a schedule early
     rng = model_rng(tc.seed)
 
@@ -779,10 +836,30 @@ def train(tc: TrainConfig, resume: bool = False) -> TrainResult:
             save_checkpoint(path, det.params, opt, config=cfg_json, epoch=epochs_done, iteration=opt.iteration,
                             rng=rng, extra=extra)
 
-    def run_eval(k, model):
+    def eval_model(k):
+        """The weights evaluated at epoch k: checkpoint_epoch_<k>.npz with its BN statistics recalibrated
+        (train.precise_bn) over tc.precise_bn training batches of dataset epoch _PRECISE_BN_EPOCH + k (never
+        a training epoch), written params-only as model_epoch_<k>.npz; the training state is untouched."""
+        from .precise_bn import recalibrate
+
+        model = load_detector(cfg, os.path.join(run_dir, f"checkpoint_epoch_{k}.npz"), dtype=np.dtype(tc.dtype),
+                              to_stage=tc.stage)
+        if not tc.precise_bn:
+            return model
+        e = _PRECISE_BN_EPOCH + k
+        order = epoch_order(tc.seed, e, len(ds))
+        picks = [order[j % len(ds)] for j in range(tc.precise_bn * B)]
+        batches = (make_batch([ds.sample(e, int(i)) for i in picks[j * B:(j + 1) * B]]) for j in range(tc.precise_bn))
+        recalibrate(model, batches, np.random.default_rng([tc.seed, k, 0, 6]))
+        save_checkpoint(os.path.join(run_dir, f"model_epoch_{k}.npz"), model.params, config=cfg_json, epoch=k,
+                        iteration=k * steps_per_epoch, extra={"precise_bn": {"batches": tc.precise_bn,
+                                                                              "batch_size": B, "dataset_epoch": e}})
+        return model
+
+    def run_eval(k):
         if not val.ids:
             return None
-        res = evaluate_val(model, val, os.path.join(run_dir, f"eval_epoch_{k}"),
+        res = evaluate_val(eval_model(k), val, os.path.join(run_dir, f"eval_epoch_{k}"),
                            os.path.join(run_dir, f"eval_epoch_{k}.json"), views=tc.val_views)
         key = "Car_3d/moderate_R40"
         shown = f"{key} {res[key]:.2f}" if key in res else ", ".join(f"{k2} {v:.2f}" for k2, v in
@@ -794,12 +871,9 @@ def train(tc: TrainConfig, resume: bool = False) -> TrainResult:
 
     # an epoch evaluation a killed run did not finish
     for k in range(1, epochs_done + 1):
-        if val.ids and not os.path.exists(os.path.join(run_dir, f"eval_epoch_{k}.json")):
-            path = os.path.join(run_dir, f"checkpoint_epoch_{k}.npz")
-            if k == epochs_done and pos == 0:
-                run_eval(k, det)
-            elif os.path.exists(path):
-                run_eval(k, load_detector(cfg, path, dtype=np.dtype(tc.dtype)))
+        if val.ids and not os.path.exists(os.path.join(run_dir, f"eval_epoch_{k}.json")) and \
+                os.path.exists(os.path.join(run_dir, f"checkpoint_epoch_{k}.npz")):
+            run_eval(k)
 
     steps_run, t_steps, frames_done, last_loss = 0, 0.0, 0, None
     logf = open(log_path, "ab")
@@ -860,7 +934,7 @@ def train(tc: TrainConfig, resume: bool = False) -> TrainResult:
             curve_png(os.path.join(run_dir, CURVE_FILE), read_log(log_path))
             if _armed(kill, "before_eval", opt.iteration):
                 _sigkill()
-            run_eval(epoch, det)
+            run_eval(epoch)
         if stopped and last_ckpt_iter != opt.iteration:
             save(latest, _armed(kill, "ckpt_rename", opt.iteration))
             last_ckpt_iter = opt.iteration
@@ -876,6 +950,7 @@ def train(tc: TrainConfig, resume: bool = False) -> TrainResult:
 
 
 __all__ = ["TrainConfig", "TrainResult", "TrainDataset", "ValFrames", "train", "augmentation_plan", "epoch_order",
+           "load_pretrained", "STAGES",
            "model_rng", "evaluate_val", "gt_database", "read_log", "curve_png", "RUN_FILE", "LOG_FILE", "LATEST",
            "CURVE_FILE", "SYNTHETIC_DIR", "KILL_ENV", "KILL_POINTS", "VAL_STREAM_OFFSET",
            "TEST_STREAM_OFFSET"]

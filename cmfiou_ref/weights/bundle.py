@@ -69,11 +69,13 @@ def _gzip_bytes(data: bytes) -> bytes:
 def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[str] = None,
                  test: Optional[Mapping[str, Any]] = None, training_time_s: Optional[float] = None,
                  out_dir: Optional[str] = None, notes: Optional[str] = None,
-                 checkpoint: Optional[str] = None) -> Dict[str, Any]:
+                 checkpoint: Optional[str] = None, pretrain_run: Optional[str] = None,
+                 pretrain_command: Optional[str] = None) -> Dict[str, Any]:
     """Write <name>.npz, <name>.json, <name>_log.jsonl.gz from the finished run `run_dir`; returns the card.
 
     Args:
-        run_dir: a train.loop run directory whose last epoch is done (checkpoint_epoch_<E>.npz).
+        run_dir: a train.loop run directory whose last epoch is done: its model_epoch_<E>.npz (the
+            evaluated weights, precise-BN statistics), else checkpoint_epoch_<E>.npz, is bundled.
         checkpoint: another checkpoint of the run to bundle instead (e.g. checkpoint_latest.npz of an
             unfinished run; the card records its iteration).
         command: the exact training command line (the card records it).
@@ -81,6 +83,10 @@ def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[s
         test: what those frames are (stream seed, count, command lines), recorded as given.
         training_time_s: the run's wall time; None: from the files' times (run.json to the last
             checkpoint, data generation and epoch evaluations included).
+        pretrain_run, pretrain_command: the first-stage run (`train --stage dense_head`) whose checkpoint
+            the run started from (`--pretrained`) and its command: the card gains "pretrain" (its command,
+            settings, iterations, time, val curve, log <name>_pretrain_log.jsonl.gz) and its time counts
+            in training_time_s.
     """
     from ..train.checkpoint import load_checkpoint, save_checkpoint
     from ..train.loop import LOG_FILE, RUN_FILE
@@ -91,12 +97,21 @@ def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[s
         run = json.load(f)
     settings = run["settings"]
     epochs = int(settings["epochs"])
-    last = checkpoint or os.path.join(run_dir, f"checkpoint_epoch_{epochs}.npz")
+    last = checkpoint or os.path.join(run_dir, f"model_epoch_{epochs}.npz")  # the evaluated (precise-BN) weights
+    if checkpoint is None and not os.path.isfile(last):  # a run with --precise-bn 0
+        last = os.path.join(run_dir, f"checkpoint_epoch_{epochs}.npz")
     if not os.path.isfile(last):
         raise FileNotFoundError(f"{last}: the run has not finished its {epochs} epochs")
     ck = load_checkpoint(last)
     if training_time_s is None:
         training_time_s = os.path.getmtime(last) - os.path.getmtime(os.path.join(run_dir, RUN_FILE))
+    bn = (ck.header.get("extra") or {}).get("precise_bn")
+    pre = None
+    if pretrain_run is not None:
+        if not pretrain_command:
+            raise ValueError("pretrain_command: the first-stage run's command is needed with pretrain_run")
+        pre = _run_summary(pretrain_run)
+        training_time_s = float(training_time_s) + pre["training_time_s"]
     os.makedirs(out_dir, exist_ok=True)
     npz = os.path.join(out_dir, f"{name}.npz")
     extra = {"command": command, "settings": settings, "trained_on": "synthetic scenes (cmfiou_ref.data.synthetic)"}
@@ -104,15 +119,21 @@ def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[s
                     iteration=int(ck.header["iteration"]), extra=extra)
     with open(os.path.join(run_dir, LOG_FILE), "rb") as f:
         atomic_write_bytes(os.path.join(out_dir, f"{name}_log.jsonl.gz"), _gzip_bytes(f.read()))
+    if pre is not None:
+        with open(os.path.join(pretrain_run, LOG_FILE), "rb") as f:
+            atomic_write_bytes(os.path.join(out_dir, f"{name}_pretrain_log.jsonl.gz"), _gzip_bytes(f.read()))
     card: Dict[str, Any] = {
         "name": name, "config": name, "checkpoint": f"{name}.npz", "checkpoint_sha256": sha256_file(npz),
         "log": f"{name}_log.jsonl.gz", "command": command, "settings": settings,
         "epochs": epochs, "iterations": int(ck.header["iteration"]), "steps_per_epoch": run["steps_per_epoch"],
         "augmentations": run.get("augmentations"), "training_time_s": round(float(training_time_s), 1),
+        "precise_bn": bn,
         "machine": machine(), "versions": ck.header.get("versions"),
         "metric": "KITTI 3D AP R40, moderate, standard overlaps (Car 0.7, Pedestrian 0.5, Cyclist 0.5), percent",
         "val_curve": val_curve(run_dir, epochs, int(run["steps_per_epoch"])),
     }
+    if pre is not None:
+        card["pretrain"] = {"command": pretrain_command, **pre, "log": f"{name}_pretrain_log.jsonl.gz"}
     if test_eval is not None:
         with open(test_eval, encoding="utf-8") as f:
             card["test"] = {**(dict(test) if test else {}), "ap": ap_row(json.load(f))}
@@ -120,6 +141,24 @@ def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[s
         card["notes"] = notes
     atomic_write_text(os.path.join(out_dir, f"{name}.json"), json.dumps(card, indent=1, sort_keys=True) + "\n")
     return card
+
+
+def _run_summary(run_dir: str) -> Dict[str, Any]:
+    """settings, epochs, iterations, wall time and val curve of a finished run (its last epoch's checkpoint)."""
+    from ..train.checkpoint import load_checkpoint
+    from ..train.loop import RUN_FILE
+
+    with open(os.path.join(run_dir, RUN_FILE), encoding="utf-8") as f:
+        run = json.load(f)
+    epochs = int(run["settings"]["epochs"])
+    last = os.path.join(run_dir, f"checkpoint_epoch_{epochs}.npz")
+    if not os.path.isfile(last):
+        raise FileNotFoundError(f"{last}: the run has not finished its {epochs} epochs")
+    ck = load_checkpoint(last)
+    return {"settings": run["settings"], "epochs": epochs, "iterations": int(ck.header["iteration"]),
+            "checkpoint_sha256": sha256_file(last),
+            "training_time_s": round(os.path.getmtime(last) - os.path.getmtime(os.path.join(run_dir, RUN_FILE)), 1),
+            "val_curve": val_curve(run_dir, epochs, int(run["steps_per_epoch"]))}
 
 
 __all__ = ["write_bundle", "ap_row", "val_curve", "machine", "AP_KEYS"]

@@ -28,6 +28,7 @@ import math
 from ._torch import torch
 
 nn = torch.nn
+MAX_SIZE_CODE = math.log(1000.0 / 16.0)  # cmfiou_ref.ops.box_coder.MAX_SIZE_CODE, restated
 F = torch.nn.functional
 
 
@@ -149,7 +150,10 @@ class AnchorHeadSingle(nn.Module):
         anchors = self.anchors.to(box_preds.dtype)
         N = anchors.shape[0]
         bcls = cls_preds.reshape(B, N, -1)
-        bbox = decode_boxes(box_preds.reshape(B, N, -1), anchors[None])
+        enc = box_preds.reshape(B, N, -1)
+        # ours (cmfiou_ref.ops.box_coder.MAX_SIZE_CODE, restated): the size codes clamped before exp
+        enc = torch.cat([enc[..., :3], torch.clamp(enc[..., 3:6], max=MAX_SIZE_CODE), enc[..., 6:]], dim=-1)
+        bbox = decode_boxes(enc, anchors[None])
         dir_labels = torch.argmax(dir_cls_preds.reshape(B, N, -1), dim=-1)
         period = 2 * math.pi / self.num_dir_bins
         rot = limit_period(bbox[..., 6] - self.dir_offset, self.dir_limit_offset, period)

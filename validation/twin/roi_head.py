@@ -364,7 +364,7 @@ def part_sample(parts_feat, xs, ys):
     return F.grid_sample(parts_feat[:, None], grid, align_corners=False)[:, 0, :, 0]
 
 
-MAX_SIZE_CODE = math.log(1000.0 / 16.0)  # cmfiou_ref.models.roi_head.MAX_SIZE_CODE, restated
+MAX_SIZE_CODE = math.log(1000.0 / 16.0)  # cmfiou_ref.ops.box_coder.MAX_SIZE_CODE, restated
 
 
 def decode_roi_boxes(reg, rois):
