@@ -423,3 +423,8 @@ def test_first_stage_run_then_pretrained_whole_run(small_cfg, reference, tmp_pat
         loop.load_pretrained(build_detector(load_config("tiny"), seed=0, to_stage="dense_head"), r.checkpoint,
                              load_config("tiny"))
     assert not os.path.exists(tmp_path / "x")
+    # without val frames the epoch ends still write the precise-BN weights (what detect / the ablations load)
+    v0 = tmp_path / "v0"
+    loop.train(_tc(small_cfg, v0, val=0, epochs=2, stage="dense_head"))
+    assert (v0 / "model_epoch_1.npz").exists() and (v0 / "model_epoch_2.npz").exists()
+    assert not list(v0.glob("eval_epoch_*"))

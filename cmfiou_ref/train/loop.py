@@ -857,9 +857,12 @@ def train(tc: TrainConfig, resume: bool = False) -> TrainResult:
         return model
 
     def run_eval(k):
+        if not val.ids and not tc.precise_bn:
+            return None
+        model = eval_model(k)  # model_epoch_<k>.npz also without val frames: the weights to detect with
         if not val.ids:
             return None
-        res = evaluate_val(eval_model(k), val, os.path.join(run_dir, f"eval_epoch_{k}"),
+        res = evaluate_val(model, val, os.path.join(run_dir, f"eval_epoch_{k}"),
                            os.path.join(run_dir, f"eval_epoch_{k}.json"), views=tc.val_views)
         key = "Car_3d/moderate_R40"
         shown = f"{key} {res[key]:.2f}" if key in res else ", ".join(f"{k2} {v:.2f}" for k2, v in
@@ -871,8 +874,9 @@ def train(tc: TrainConfig, resume: bool = False) -> TrainResult:
 
     # an epoch evaluation a killed run did not finish
     for k in range(1, epochs_done + 1):
-        if val.ids and not os.path.exists(os.path.join(run_dir, f"eval_epoch_{k}.json")) and \
-                os.path.exists(os.path.join(run_dir, f"checkpoint_epoch_{k}.npz")):
+        missing = (val.ids and not os.path.exists(os.path.join(run_dir, f"eval_epoch_{k}.json"))) or \
+            (tc.precise_bn and not os.path.exists(os.path.join(run_dir, f"model_epoch_{k}.npz")))
+        if missing and os.path.exists(os.path.join(run_dir, f"checkpoint_epoch_{k}.npz")):
             run_eval(k)
 
     steps_run, t_steps, frames_done, last_loss = 0, 0.0, 0, None

@@ -15,7 +15,7 @@ switches; the header comment of each names its row of the paper's tables):
                --resume (the loop's exact resume); a run made with other settings refuses to resume (use
                another --runs folder).
     2. detect  cmfiou-ref detect --synthetic M --seed S + TEST_STREAM_OFFSET --cfg V.yaml
-                               --ckpt RUNS/V/train/checkpoint_epoch_E.npz --out RUNS/V/test --force
+                               --ckpt RUNS/V/train/model_epoch_E.npz --out RUNS/V/test --force
                (held-out test scenes: a stream no variant trained or validated on), skipped when RUNS/V/
                state.json says it ran on this very checkpoint (sha256) and RUNS/V/test/eval.json exists.
     3. eval    cmfiou-ref eval --gt-dir RUNS/V/test/label_2 --pred-dir RUNS/V/test/data
@@ -250,7 +250,10 @@ def run_variant(name: str, a) -> Dict[str, Any]:
         _write_json(state_path, state)
         if not train_finished(run_dir, a.epochs, a.val):
             raise RuntimeError(f"training ended without {run_dir}/checkpoint_epoch_{a.epochs}.npz")
-    ckpt = os.path.join(run_dir, f"checkpoint_epoch_{a.epochs}.npz")
+    # the last epoch's evaluated weights (precise-BN statistics, train --precise-bn), else its checkpoint
+    ckpt = os.path.join(run_dir, f"model_epoch_{a.epochs}.npz")
+    if not os.path.isfile(ckpt):
+        ckpt = os.path.join(run_dir, f"checkpoint_epoch_{a.epochs}.npz")
     sha = sha256_file(ckpt)
     eval_json = os.path.join(test_dir, "eval.json")
     want = {"ckpt_sha256": sha, "test_frames": a.test_frames, "test_seed": test_seed(a.seed),
