@@ -53,6 +53,13 @@ Run directory (RUN_DIR):
                                extra.train the loop state (epoch, step_in_epoch, log_bytes, log_lines);
                                header config = detect.config_dict(cfg), epoch = completed epochs
     checkpoint_epoch_<k>.npz   the same at the end of epoch k (1-based)
+    model_epoch_<k>.npz        the weights evaluated at the end of epoch k (precise_bn > 0): epoch k's
+                               parameters with BN statistics recomputed over precise_bn training batches
+                               (train.precise_bn; dataset epochs 1_000_000 + k, never trained on); no
+                               optimiser state; what `detect --ckpt` and the bundle should load: the
+                               momentum-0.01 running statistics of a short CPU run lag far behind the
+                               weights (tiny first stage after 600 iterations, val Car BEV AP R40 moderate
+                               0.0 with the running statistics, 13.5 recalibrated)
     eval_epoch_<k>.json        KITTI AP at the end of epoch k on the val frames: eval.kitti_eval
                                result_dict, the JSON `cmfiou-ref eval --out` writes
     eval_epoch_<k>/<id>.txt    the val predictions (KITTI results files, what `cmfiou-ref eval
