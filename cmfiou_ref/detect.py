@@ -224,7 +224,6 @@ def load_detector(cfg, ckpt=None, dtype=np.float32, *, seed: int = 0, to_stage: 
     """
     from .models.detector import build_detector
     from .npz import sha256_file
-    from .train.checkpoint import CheckpointError, load_checkpoint
 
     cfg = _as_config(cfg)
     bundled = ckpt is None
@@ -237,26 +236,47 @@ def load_detector(cfg, ckpt=None, dtype=np.float32, *, seed: int = 0, to_stage: 
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such checkpoint file")
     if path.endswith(".pth"):
-        state = _convert_upstream(path, det)
+        _fit_state(det, path, cfg, _convert_upstream(path, det), strict=True)
         source, trained = "upstream", True
     else:
-        ck = load_checkpoint(path)
-        check_checkpoint_config(path, ck.header.get("config"), cfg)
-        state = ck.params
-        if bundled and to_stage is not None:  # the bundled whole detector: the built stages' part of it
-            names = set(det.params.names())
-            state = {k: v for k, v in state.items() if k in names}
+        # the bundled whole detector into a first stage: the built stages' part of it
+        ck, _ = load_checkpoint_params(det, path, cfg, extra_ok=bundled and to_stage is not None)
         source = "bundled" if bundled else "checkpoint"
         trained = bool(ck.header.get("epoch") or ck.header.get("iteration") or ck.header.get("source"))
-    problems = det.params.check_state_dict(state, strict=True, cast=True)
+    det.weights_info = WeightsInfo(source, path, sha256_file(path), None, trained)
+    return det
+
+
+def load_checkpoint_params(det, path: str, cfg, *, extra_ok: bool = False, missing_ok: bool = False):
+    """Load the parameters of cmfiou-ref checkpoint `path` into det (in place); returns (the Checkpoint, the
+    number of arrays loaded). The checkpoint's config must build cfg's detector (check_checkpoint_config).
+    extra_ok: keys det lacks are ignored (a whole detector's checkpoint into its first stage); missing_ok:
+    det's keys the checkpoint lacks keep their values (train.loop.load_pretrained). CheckpointError naming
+    the file and the keys otherwise; det is unchanged when anything does not fit."""
+    from .train.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(path)
+    check_checkpoint_config(path, ck.header.get("config"), cfg)
+    state = ck.params
+    if extra_ok:
+        names = set(det.params.names())
+        state = {k: v for k, v in state.items() if k in names}
+    _fit_state(det, path, cfg, state, strict=not missing_ok)
+    return ck, len(state)
+
+
+def _fit_state(det, path, cfg, state, strict: bool) -> None:
+    from .train.checkpoint import CheckpointError
+
+    if not state:
+        raise CheckpointError(f"{path}: no parameter of the checkpoint is one of the {config_name(cfg)} detector's")
+    problems = det.params.check_state_dict(state, strict=strict, cast=True)
     if problems:
         shown = problems[:20]
         more = f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else ""
         raise CheckpointError(f"{path}: checkpoint does not fit the {config_name(cfg)} detector:\n  "
                               + "\n  ".join(shown) + more)
-    det.load_state_dict(state, strict=True, cast=True)
-    det.weights_info = WeightsInfo(source, path, sha256_file(path), None, trained)
-    return det
+    det.params.load_state_dict(state, strict=strict, cast=True)
 
 
 def weights_info(det) -> WeightsInfo:

@@ -122,7 +122,7 @@ import numpy as np
 
 from ..checks import InputError
 from ..data.dataset import KittiDataset, label_boxes
-from ..npz import atomic_write_bytes, atomic_write_text, load_npz, save_npz
+from ..npz import atomic_write_bytes, atomic_write_text, load_npz, save_npz, sha256_file
 
 RUN_FORMAT = "cmfiou-ref-train-run"
 RUN_FORMAT_VERSION = 1
@@ -653,35 +653,18 @@ def _run_record(tc: TrainConfig, cfg_json: dict, plan: dict, train_ids, val_ids,
             "settings": {k: getattr(tc, k) for k in _RUN_FIELDS}, "config": cfg_json,
             "train_ids": list(train_ids), "val_ids": list(val_ids), "steps_per_epoch": steps_per_epoch,
             "total_steps": total, "augmentations": plan["applied"], "augmentations_skipped": plan["skipped"],
-            "pretrained_sha256": _sha256(tc.pretrained) if tc.pretrained else None}
-
-
-def _sha256(path: str) -> str:
-    from ..npz import sha256_file
-
-    return sha256_file(path)
+            "pretrained_sha256": sha256_file(tc.pretrained) if tc.pretrained else None}
 
 
 def load_pretrained(det, path: str, cfg) -> int:
     """Initialise det from the parameters of checkpoint `path` that det has (OpenPCDet's --pretrained_model;
     e.g. a first-stage run's weights for the whole detector): every such key must have det's shape, the
-    checkpoint's config must build the same detector (detect.check_checkpoint_config), and at least one key
-    must match. Keys det lacks are ignored; det's keys the checkpoint lacks keep their seeded values.
+    checkpoint's config must build the same detector, and at least one key must match. Keys det lacks are
+    ignored; det's keys the checkpoint lacks keep their seeded values (detect.load_checkpoint_params).
     Returns the number of arrays loaded; CheckpointError naming the file and key otherwise."""
-    from ..detect import check_checkpoint_config
-    from .checkpoint import CheckpointError, load_checkpoint
+    from ..detect import load_checkpoint_params
 
-    ck = load_checkpoint(path)
-    check_checkpoint_config(path, ck.header.get("config"), cfg)
-    names = set(det.params.names())
-    state = {k: v for k, v in ck.params.items() if k in names}
-    if not state:
-        raise CheckpointError(f"{path}: no parameter of the checkpoint is one of the detector's")
-    problems = det.params.check_state_dict(state, strict=False, cast=True)
-    if problems:
-        raise CheckpointError(f"{path}: pretrained weights do not fit the detector:\n  " + "\n  ".join(problems[:20]))
-    det.params.load_state_dict(state, strict=False, cast=True)
-    return len(state)
+    return load_checkpoint_params(det, path, cfg, extra_ok=True, missing_ok=True)[1]
 
 
 def _check_resumable(run_dir: str, record: dict) -> None:

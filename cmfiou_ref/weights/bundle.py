@@ -88,23 +88,16 @@ def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[s
             settings, iterations, time, val curve, log <name>_pretrain_log.jsonl.gz) and its time counts
             in training_time_s.
     """
-    from ..train.checkpoint import load_checkpoint, save_checkpoint
-    from ..train.loop import LOG_FILE, RUN_FILE
+    from ..train.checkpoint import save_checkpoint
+    from ..train.loop import LOG_FILE
     from . import WEIGHTS_DIR
 
     out_dir = WEIGHTS_DIR if out_dir is None else out_dir
-    with open(os.path.join(run_dir, RUN_FILE), encoding="utf-8") as f:
-        run = json.load(f)
+    run, last, ck = _finished_run(run_dir, checkpoint, evaluated=True)
     settings = run["settings"]
     epochs = int(settings["epochs"])
-    last = checkpoint or os.path.join(run_dir, f"model_epoch_{epochs}.npz")  # the evaluated (precise-BN) weights
-    if checkpoint is None and not os.path.isfile(last):  # a run with --precise-bn 0
-        last = os.path.join(run_dir, f"checkpoint_epoch_{epochs}.npz")
-    if not os.path.isfile(last):
-        raise FileNotFoundError(f"{last}: the run has not finished its {epochs} epochs")
-    ck = load_checkpoint(last)
     if training_time_s is None:
-        training_time_s = os.path.getmtime(last) - os.path.getmtime(os.path.join(run_dir, RUN_FILE))
+        training_time_s = _wall_time(run_dir, last)
     bn = (ck.header.get("extra") or {}).get("precise_bn")
     pre = None
     if pretrain_run is not None:
@@ -143,21 +136,40 @@ def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[s
     return card
 
 
-def _run_summary(run_dir: str) -> Dict[str, Any]:
-    """settings, epochs, iterations, wall time and val curve of a finished run (its last epoch's checkpoint)."""
+def _finished_run(run_dir: str, checkpoint: Optional[str] = None, evaluated: bool = True):
+    """(run.json, checkpoint path, Checkpoint) of a train.loop run: `checkpoint`, else its last epoch's
+    model_epoch_<E>.npz (evaluated: the precise-BN weights; absent for --precise-bn 0 runs) or
+    checkpoint_epoch_<E>.npz; FileNotFoundError when the run has not finished."""
     from ..train.checkpoint import load_checkpoint
     from ..train.loop import RUN_FILE
 
     with open(os.path.join(run_dir, RUN_FILE), encoding="utf-8") as f:
         run = json.load(f)
     epochs = int(run["settings"]["epochs"])
-    last = os.path.join(run_dir, f"checkpoint_epoch_{epochs}.npz")
+    last = checkpoint
+    if last is None:
+        last = os.path.join(run_dir, f"model_epoch_{epochs}.npz")
+        if not (evaluated and os.path.isfile(last)):
+            last = os.path.join(run_dir, f"checkpoint_epoch_{epochs}.npz")
     if not os.path.isfile(last):
         raise FileNotFoundError(f"{last}: the run has not finished its {epochs} epochs")
-    ck = load_checkpoint(last)
+    return run, last, load_checkpoint(last)
+
+
+def _wall_time(run_dir: str, last: str) -> float:
+    """run.json to `last` (data generation and epoch evaluations included), from the files' times."""
+    from ..train.loop import RUN_FILE
+
+    return os.path.getmtime(last) - os.path.getmtime(os.path.join(run_dir, RUN_FILE))
+
+
+def _run_summary(run_dir: str) -> Dict[str, Any]:
+    """settings, epochs, iterations, wall time and val curve of a finished run (its last epoch's checkpoint,
+    what --pretrained reads)."""
+    run, last, ck = _finished_run(run_dir, evaluated=False)
+    epochs = int(run["settings"]["epochs"])
     return {"settings": run["settings"], "epochs": epochs, "iterations": int(ck.header["iteration"]),
-            "checkpoint_sha256": sha256_file(last),
-            "training_time_s": round(os.path.getmtime(last) - os.path.getmtime(os.path.join(run_dir, RUN_FILE)), 1),
+            "checkpoint_sha256": sha256_file(last), "training_time_s": round(_wall_time(run_dir, last), 1),
             "val_curve": val_curve(run_dir, epochs, int(run["steps_per_epoch"]))}
 
 
