@@ -6,6 +6,9 @@ and what was given, so a bad call never reaches a kernel (no segfault, no silent
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import numpy as np
 
 from .conventions import FLOAT_DTYPES
@@ -13,6 +16,49 @@ from .conventions import FLOAT_DTYPES
 
 class InputError(ValueError):
     """A bad argument to a public function: the message names it, the expectation and the value."""
+
+
+class NonFiniteError(InputError):
+    """NaN / inf where finite values are needed: in an input, or in what a detector stage produced."""
+
+
+# Whether float arguments get their default NaN / inf scan (below). The detector turns it off inside
+# its stages (`finite_scans_at_boundaries`) and scans each stage's inputs and outputs instead: the ops
+# inside a stage re-scanned every intermediate array (about 0.2 s of a 2 s `paper` forward, 12 % of a
+# training step), and inside a stage a non-finite value can only come from finite inputs and weights
+# by overflow, which the stage's output scan still catches and names.
+_SCAN_FINITE = contextvars.ContextVar("cmfiou_ref_scan_finite", default=True)
+
+
+@contextlib.contextmanager
+def finite_scans_at_boundaries():
+    """Within the block, float arguments skip their default finite scan (explicit finite=True still
+    scans; shapes, dtypes and index ranges are still checked). Whoever opens it scans what goes in and
+    comes out (`check_finite_tree`)."""
+    token = _SCAN_FINITE.set(False)
+    try:
+        yield
+    finally:
+        _SCAN_FINITE.reset(token)
+
+
+def check_finite_tree(what: str, value) -> None:
+    """NonFiniteError naming `what` (and the key / index path) when a float array in `value` holds NaN /
+    inf: ndarrays, objects with a `features` array (sparse tensors), dicts, lists and tuples of those;
+    anything else is ignored."""
+    stack = [(what, value)]
+    while stack:
+        name, v = stack.pop()
+        if isinstance(v, np.ndarray):
+            if v.dtype.kind == "f" and v.size and not np.isfinite(v).all():
+                bad = np.argwhere(~np.isfinite(v))[0]
+                raise NonFiniteError(f"{name}: non-finite value {v[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+        elif isinstance(v, dict):
+            stack.extend((f"{name}[{k!r}]", x) for k, x in v.items())
+        elif isinstance(v, (list, tuple)):
+            stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
+        elif isinstance(getattr(v, "features", None), np.ndarray):
+            stack.append((f"{name}.features", v.features))
 
 
 def _shape_str(shape) -> str:
@@ -47,7 +93,7 @@ def check_array(name: str, x, shape=None, dtype=None, kind=None, finite=None, al
     if not allow_empty and x.size == 0:
         raise InputError(f"{name}: expected a non-empty array, got shape {tuple(x.shape)}")
     if finite is None:
-        finite = x.dtype.kind == "f"
+        finite = x.dtype.kind == "f" and _SCAN_FINITE.get()
     if finite and x.dtype.kind == "f" and x.size and not np.isfinite(x).all():
         bad = np.argwhere(~np.isfinite(x))[0]
         raise InputError(f"{name}: expected finite values, got {x[tuple(bad)]} at index {tuple(int(i) for i in bad)}")

@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from ._platform import tune_allocator
+
+    tune_allocator()  # keep freed buffers for reuse (see _platform); changes no result
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):

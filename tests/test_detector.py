@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from cmfiou_ref.checks import InputError
+from cmfiou_ref.checks import InputError, NonFiniteError, check_float, finite_scans_at_boundaries
 from cmfiou_ref.models import build_detector, frame_sample, load_config, make_batch, synthetic_batch
 from cmfiou_ref.models.detector import STAGE_NAMES
 from cmfiou_ref.nn.params import StateDictError
@@ -195,6 +195,43 @@ def test_forward_backward_contract(tiny, small_batch):
     first = grads["dense_head.conv_box.weight"].copy()
     det.backward(d_out, runs)
     np.testing.assert_allclose(grads["dense_head.conv_box.weight"], 2 * first, rtol=1e-6, atol=0)
+
+
+def test_finite_scans_move_to_the_stage_boundaries(tiny, small_batch):
+    """Inside the detector's stages the ops skip their per-argument NaN / inf scans; the detector scans what
+    enters a stage from the batch and what each stage writes, and names the stage and the key."""
+    bad = np.ones((3, 2), np.float32)
+    bad[1, 1] = np.nan
+    with pytest.raises(InputError, match="finite"):
+        check_float("x", bad)
+    with finite_scans_at_boundaries():
+        assert check_float("x", bad) is bad  # no scan in here
+        with pytest.raises(InputError, match="finite"):
+            from cmfiou_ref.checks import check_array
+            check_array("x", bad, finite=True)  # an explicit request still scans
+    with pytest.raises(InputError, match="finite"):
+        check_float("x", bad)  # restored on exit
+    det = build_detector(tiny, seed=0)
+    batch = dict(small_batch)
+    v = batch["voxels"].copy()
+    v[0, 0, 0] = np.inf
+    batch["voxels"] = v
+    with pytest.raises(NonFiniteError, match=r"vfe: batch\['voxels'\].*inf"):
+        det.forward(batch, training=False, to_stage="dense_head")
+    # an overflow inside a stage is caught at its output, naming it
+    # a conv and the deblock after it: 1e-3 * 3e38 * 3e38 overflows to +inf (a NaN would die in the ReLU)
+    names = ["backbone_2d.blocks.0.1.weight", "backbone_2d.deblocks.0.0.weight"]
+    keep = {n: det.params[n].copy() for n in names}
+    for n in names:
+        det.params[n][...] = 3e38
+    try:
+        with pytest.raises(NonFiniteError, match="backbone_2d: output 'spatial_features_2d'"), \
+                np.errstate(over="ignore", invalid="ignore"):
+            det.forward(small_batch, training=False, to_stage="dense_head")
+    finally:
+        for n in names:
+            det.params[n][...] = keep[n]
+    det.forward(small_batch, training=False, to_stage="dense_head")  # and the detector is fine again
 
 
 def test_one_stage_alone(tiny, small_batch):

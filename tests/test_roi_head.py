@@ -12,8 +12,9 @@ import pytest
 from cmfiou_ref.models import build_detector, load_config, synthetic_batch
 from cmfiou_ref.models.detector import frame_view_samples, make_view_batch, view_params
 from cmfiou_ref.models.post_processing import post_processing
-from cmfiou_ref.models.roi_head import (PAD_LOGIT, canonical_targets, decode_roi_boxes, decode_roi_boxes_backward,
-                                        part_grid, part_scores, part_scores_backward)
+from cmfiou_ref.models.roi_head import (PAD_LOGIT, LazyParts, canonical_targets, decode_roi_boxes,
+                                        decode_roi_boxes_backward, part_grid, part_pixels, part_scores,
+                                        part_scores_backward)
 from cmfiou_ref.testing import gradcheck
 from cmfiou_ref.testing.params import randomise_bn
 from cmfiou_ref.testing.threads import assert_bit_identical_across_threads
@@ -122,6 +123,51 @@ def test_part_scores_position_sensitive_and_gradcheck():
 
 # ---------------------------------------------------------------------------------------------
 # forward
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_test_time_conv_part_only_at_sampled_pixels(tiny, eval_batch, dtype):
+    """A test-time forward evaluates conv_part only at the pixels the PART sampling reads: those values are
+    the full map's within the rounding envelope of its two GEMMs, every pixel any iteration's sampling
+    reads is filled, and the head's outputs are those of the full map."""
+    det = build_detector(tiny, seed=0, dtype=dtype)
+    randomise_bn(det.params, np.random.default_rng(3), prefix="roi_head.conv_part")  # eval BN: not identity
+    batch = {k: (v.astype(dtype) if isinstance(v, np.ndarray) and v.dtype.kind == "f" else v)
+             for k, v in eval_batch.items()}
+    out, runs = det.forward(batch, training=False)
+    head = det.roi_head
+    lazy = next(r.cache for r in runs if r.name == "roi_head").parts
+    assert isinstance(lazy, LazyParts) and 0 < lazy.done.mean() < 0.5
+    full, _ = head._conv_part(lazy.x, False)
+    # Rounding envelope of lazy vs full (the same formulas; only the GEMMs' blocking may differ):
+    # 3x3 conv, K = 9C terms: |da| <= 2 gamma_K sum |w||x| (one rounding envelope per side);
+    # BN with running statistics, y = g ((a - mean) invstd) + b: |dy| <= s |da| + 2 * 3 eps |y|, s = |g invstd|;
+    # ReLU is 1-Lipschitz; 1x1 conv, C terms: |dout| <= |w3| |dr| + 2 gamma_C |w3| |r|; gamma_n <= n eps here.
+    C = lazy.x.shape[1]
+    eps = float(np.finfo(dtype).eps)
+    w0 = np.abs(head.w_part0).astype(np.float64)
+    xa = np.abs(lazy.x).astype(np.float64)
+    pad = np.pad(xa, ((0, 0), (0, 0), (1, 1), (1, 1)))
+    H, W = xa.shape[2:]
+    conv_abs = sum(np.einsum("oc,bchw->bohw", w0[:, :, ky, kx], pad[:, :, ky:ky + H, kx:kx + W])
+                   for ky in range(3) for kx in range(3))
+    bn = head.bn_part
+    col = lambda v: np.abs(np.asarray(v, np.float64))[None, :, None, None]  # noqa: E731
+    s_bn = col(bn.weight) / np.sqrt(col(bn.running_var) + 1e-3)
+    y_abs = s_bn * (conv_abs + col(bn.running_mean)) + col(bn.bias)
+    dr = s_bn * 2 * 9 * C * eps * conv_abs + 6 * eps * y_abs
+    w3 = np.abs(head.w_part3[:, :, 0, 0]).astype(np.float64)
+    bound = np.einsum("oc,bchw->bohw", w3, dr + 2 * C * eps * y_abs)
+    m = np.broadcast_to(lazy.done[:, None], full.shape)
+    assert np.all(np.abs(lazy.maps - full)[m] <= bound[m])
+    assert np.all(lazy.maps[~m] == 0)
+    R = tiny["MODEL"]["ROI_HEAD"]["PART"]["SIZE"]
+    for st in head.last_stage_outputs:  # every iteration's rois read filled pixels only
+        pix = part_pixels(st["rois"], R, head.part_offsets, head.part_stride, H, W, dtype)
+        assert lazy.done[0, pix[:, 0], pix[:, 1]].all()
+        got = part_scores(lazy.maps, st["rois"][None], R, head.part_offsets, head.part_stride)[0]
+        ref = part_scores(full, st["rois"][None], R, head.part_offsets, head.part_stride)[0]
+        assert np.all(np.abs(got - ref) <= bound.max())
 
 
 def test_eval_forward_shapes_and_post_processing(tiny, eval_batch):

@@ -6,8 +6,9 @@ float32, eval mode. --quick: the `tiny` config on a synthetic frame.
 
 Records (medians over --repeat):
     - "forward 1 view": vfe -> roi_head (T = ROT_NUM iterations on one view) -> post-processing;
-      reference: the torch twin (validation/twin: Stage1Twin + RoIHeadTwin, same weights) on the same
-      voxel features and rois, when it imports;
+      reference: the torch twin (validation/twin: Stage1Twin + RoIHeadTwin, same weights), its first stage
+      from the same voxel features then its RoI head on our rois, timed together, when it imports (no VFE,
+      NMS or post-processing in the twin, so the ratio slightly favours the twin);
     - one row per stage of that forward (each on its own inputs; roi_head with the twin's RoIHeadTwin);
     - "forward 3 views": the ROT_NUM test-time views (models.detector.make_view_batch: every view its own
       batch entry through the first stages), the RoI head pooling view i at iteration i;
@@ -24,7 +25,7 @@ import os
 import numpy as np
 
 from .registry import bench, record
-from .stage1 import _batch, _median, _peak_memory, import_twin, process_peak_memory
+from .stage1 import _batch, _median, _peak_memory, import_twin, process_peak_memory, twin_stage_fns
 
 
 def _head_twin(cfg, det):
@@ -72,7 +73,7 @@ def bench_detector(ctx):
     extra.update(_peak_memory(full))
     extra.update(process_peak_memory(name, None, ctx.quick, post=True))
     twin = _head_twin(cfg, det)
-    ref_head = None
+    ref_head = ref_whole = None
     if twin is not None:
         import torch
 
@@ -85,16 +86,26 @@ def bench_detector(ctx):
         try:
             ref_head = {"name": "torch RoIHeadTwin (torch threads %d)" % torch.get_num_threads(),
                         "median_s": _median(t_head, repeat)["median_s"]}
+            first, first_name = twin_stage_fns(cfg, det, batch, out)
+            if first:
+                def t_whole():
+                    first["forward"]()
+                    return t_head()
+
+                ref_whole = {"name": "torch twin: first stage + RoIHeadTwin",
+                             "median_s": _median(t_whole, repeat)["median_s"]}
+                extra["twin_reference"] = (f"{first_name} from the voxel features to the decoded boxes, then the "
+                                           "RoIHeadTwin on our rois (no VFE, NMS or post-processing in the twin)")
         except Exception as e:  # noqa: BLE001 - the reference is optional; say why it is missing
             extra["twin_error"] = f"{type(e).__name__}: {e}"
     rows = []
     for stage in det.module_list:
-        inputs = stage.take_inputs(out)
-        t = _median(lambda s=stage, i=inputs: s.forward(i, False), repeat, warmup=False)
+        # through the detector (as in the forward: finite scans at the stage's boundaries), on its own inputs
+        t = _median(lambda s=stage.name: det.forward(out, False, from_stage=s, to_stage=s), repeat, warmup=False)
         rows.append(record("detector", f"{name} {stage.name}", size, t, ctx,
                            reference=ref_head if stage.name == "roi_head" else None))
     extra["stage_share"] = {r["case"].split()[-1]: round(r["median_s"] / t_fwd["median_s"], 3) for r in rows}
-    records.append(record("detector", f"{name} forward 1 view", size, t_fwd, ctx, extra=extra))
+    records.append(record("detector", f"{name} forward 1 view", size, t_fwd, ctx, reference=ref_whole, extra=extra))
     records.extend(rows)
     t_pp = _median(lambda: post_processing(cfg, out), repeat, warmup=False)
     records.append(record("detector", f"{name} post_processing", size, t_pp, ctx))

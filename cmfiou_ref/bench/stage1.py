@@ -12,7 +12,8 @@ Records (medians over --repeat):
       reference: the torch twin (validation/twin, same weights) from voxel_features to the decoded boxes
       (no VFE, no NMS: the twin has neither), so the ratio slightly favours the twin;
     - one row per stage (vfe, backbone_3d, map_to_bev_module, backbone_2d, dense_head), each timed on the
-      stage's own inputs; the twin's counterpart as the reference where it has one (dense_head: its 1x1
+      stage's own inputs through `det.forward(from_stage=, to_stage=)` (finite scans at the stage's
+      boundaries, as in the whole forward); the twin's counterpart as the reference where it has one (dense_head: its 1x1
       convs + decoding + anchor mask, ours also runs the proposal layer);
     - "backward": one training step's backward of ours (no reference: the twin's autograd CPU backward
       through spconv is not like for like).
@@ -121,22 +122,36 @@ def _peak_memory(fn):
     return {"tracemalloc_peak_mib": round(peak / 2 ** 20, 1), "ru_maxrss_mib": round(rss, 1)}
 
 
-def _child_peak(name: str, to_stage, quick: bool, post: bool) -> dict:
-    """In a fresh process: build the detector, make the input, run one eval forward (and
-    post-processing); the process's ru_maxrss before the forward and after it, in MiB."""
+def _hwm_mib() -> float:
+    """This process's resident high-water mark in MiB: VmHWM of /proc/self/status (the current address
+    space's own, reset by exec), else ru_maxrss. ru_maxrss alone is wrong in a child: Linux carries the
+    forked parent's resident size across exec into it, so a child of a 2 GiB bench process reported 2 GiB."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except (OSError, ValueError, IndexError):
+        pass
     import resource
 
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _child_peak(name: str, to_stage, quick: bool, post: bool) -> dict:
+    """In a fresh process: build the detector, make the input, run one eval forward (and
+    post-processing); the process's resident high-water mark before the forward and after it, in MiB."""
     from ..models import build_detector, load_config
     from ..models.post_processing import post_processing
 
     cfg = load_config(name)
     det = build_detector(cfg, seed=0, to_stage=to_stage)
     batch, _ = _batch(cfg, quick)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    before = _hwm_mib()
     out, _ = det.forward(batch, training=False)
     if post:
         post_processing(cfg, out)
-    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    after = _hwm_mib()
     return {"before_forward_mib": round(before, 1), "peak_mib": round(after, 1)}
 
 
@@ -150,7 +165,11 @@ def process_peak_memory(name: str, to_stage=None, quick: bool = False, post: boo
     import json
     import subprocess
 
-    code = ("import json, sys; from cmfiou_ref.bench.stage1 import _child_peak; "
+    from .._platform import allocator_tuned
+
+    # the child allocates as this process does (the CLI's tuned allocator keeps freed buffers)
+    tune = "from cmfiou_ref._platform import tune_allocator; tune_allocator(); " if allocator_tuned() else ""
+    code = (f"import json, sys; {tune}from cmfiou_ref.bench.stage1 import _child_peak; "
             f"print(json.dumps(_child_peak({name!r}, {to_stage!r}, {bool(quick)!r}, {bool(post)!r})))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1800)
     if r.returncode != 0:
@@ -160,22 +179,13 @@ def process_peak_memory(name: str, to_stage=None, quick: bool = False, post: boo
     return {"process_peak_rss_mib": got["peak_mib"], "process_rss_before_forward_mib": got["before_forward_mib"]}
 
 
-@bench("stage1")
-def bench_stage1(ctx):
-    from ..models import build_detector, load_config
-
-    name = "tiny" if ctx.quick else "paper"
-    cfg = load_config(name)
-    det = build_detector(cfg, seed=0, to_stage="dense_head")
-    batch, what = _batch(cfg, ctx.quick)
-    repeat = 2 if ctx.quick else ctx.repeat
-    out, _ = det.forward(batch, training=False)
-    nv, nvm = len(batch["voxel_coords"]), len(batch["voxel_coords_mm"])
-    size = f"V={nv} V_mm={nvm}"
+def twin_stage_fns(cfg, det, batch, out):
+    """({stage name or "forward": callable timing the torch twin's part}, reference name), or ({}, None)
+    when the twin cannot be imported. Inputs are our first stage's outputs `out` on `batch`, converted to
+    torch once (not timed); "forward" runs the twin's whole first stage from the voxel features to the
+    decoded boxes (no VFE, no NMS: the twin has neither)."""
     twin = _twin(cfg, det)
-    records = []
-
-    # ---- the twin's stages on the same inputs (torch tensors prepared once, not timed)
+    ref_name = None
     tw = {}
     if twin is not None:
         torch, tmod, spconv_threads = twin
@@ -224,6 +234,24 @@ def bench_stage1(ctx):
               "forward": t_all}
         ref_name = f"torch twin (spconv 1 thread, dense {torch.get_num_threads()} threads)"
 
+    return tw, ref_name
+
+
+@bench("stage1")
+def bench_stage1(ctx):
+    from ..models import build_detector, load_config
+
+    name = "tiny" if ctx.quick else "paper"
+    cfg = load_config(name)
+    det = build_detector(cfg, seed=0, to_stage="dense_head")
+    batch, what = _batch(cfg, ctx.quick)
+    repeat = 2 if ctx.quick else ctx.repeat
+    out, _ = det.forward(batch, training=False)
+    nv, nvm = len(batch["voxel_coords"]), len(batch["voxel_coords_mm"])
+    size = f"V={nv} V_mm={nvm}"
+    records = []
+    tw, ref_name = twin_stage_fns(cfg, det, batch, out)
+
     def ref(key):
         if key not in tw:
             return None
@@ -235,12 +263,14 @@ def bench_stage1(ctx):
              "rois": int(out["rois"].shape[1]) if "rois" in out else None}
     extra.update(_peak_memory(lambda: det.forward(batch, training=False)))
     extra.update(process_peak_memory(name, "dense_head", ctx.quick))
-    if twin is not None:
-        extra["torch_threads"] = twin[0].get_num_threads()
+    if tw:
+        import torch
+
+        extra["torch_threads"] = torch.get_num_threads()
     stage_rows = []
     for stage in det.module_list:
-        inputs = stage.take_inputs(out)
-        t = _median(lambda s=stage, i=inputs: s.forward(i, False), repeat, warmup=False)
+        # through the detector (as in the forward: finite scans at the stage's boundaries), on its own inputs
+        t = _median(lambda s=stage.name: det.forward(out, False, from_stage=s, to_stage=s), repeat, warmup=False)
         stage_rows.append(record("stage1", f"{name} {stage.name}", size, t, ctx, reference=ref(stage.name)))
     records.append(record("stage1", f"{name} forward", size, t_fwd, ctx, reference=ref("forward"), extra=extra))
     records.extend(stage_rows)

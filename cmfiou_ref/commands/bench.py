@@ -23,6 +23,7 @@ def run(args) -> int:
 
     import numpy as np
 
+    from .. import _platform
     from ..bench.registry import BenchContext, available_ops, benches_for, gemm_gflops
     from ..npz import atomic_write_text
 
@@ -34,10 +35,14 @@ def run(args) -> int:
     gemm = gemm_gflops(512 if args.quick else 1024)
     ctx = BenchContext(repeat=max(1, args.repeat), rng=np.random.default_rng(args.seed), gemm_gflops=gemm,
                        quick=args.quick)
-    print(f"numpy float32 GEMM on this machine: {gemm:.1f} GFLOP/s (median)")
+    plat = _platform.report()
+    print(f"numpy float32 GEMM on this machine: {gemm:.1f} GFLOP/s (median); OpenBLAS kernels {plat['openblas_core']} "
+          f"(OPENBLAS_CORETYPE={plat['openblas_coretype_env']}); allocator tuned: {plat['allocator_tuned']}")
     records = []
     for fn in fns:
         records.extend(fn(ctx))
+    for r in records:
+        r["platform"] = plat
     head = f"{'op':14s} {'case':28s} {'size':26s} {'median ms':>10s} {'GFLOP/s':>8s} {'%GEMM':>6s} {'reference':>22s} {'speedup':>8s}"
     print(head)
     print("-" * len(head))

@@ -53,7 +53,7 @@ from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from ..checks import InputError
+from ..checks import InputError, check_finite_tree, finite_scans_at_boundaries
 from ..nn.params import Params
 from . import config as _config
 from .stage import Stage
@@ -166,12 +166,21 @@ class Detector:
             raise InputError(f"batch: expected a dict, got {type(batch).__name__}")
         out = dict(batch)
         runs = []
+        produced = set()
         for stage in self._slice(from_stage, to_stage):
             inputs = self._inputs(stage, out, training)
             kw = {}
             if rng is not None and "rng" in inspect.signature(stage.forward).parameters:
                 kw["rng"] = rng
-            outputs, cache = stage.forward(inputs, training, **kw)
+            # finite scans at the stage's boundaries instead of inside every op (checks.finite_scans_at_boundaries)
+            for k, v in inputs.items():
+                if k not in produced:
+                    check_finite_tree(f"{stage.name}: batch[{k!r}]", v)
+            with finite_scans_at_boundaries():
+                outputs, cache = stage.forward(inputs, training, **kw)
+            for k, v in outputs.items():
+                check_finite_tree(f"{stage.name}: output {k!r}", v)
+            produced.update(outputs)
             out.update(outputs)
             runs.append(StageRun(stage.name, outputs, cache))
         return out, runs
@@ -211,7 +220,9 @@ class Detector:
             d_outputs = {k: grads.pop(k) for k in stage.writes if k in grads}
             if not d_outputs:
                 continue  # nothing downstream depends on this stage's outputs
-            for k, g in stage.backward(d_outputs, run.cache).items():
+            with finite_scans_at_boundaries():  # the optimiser rejects a non-finite parameter gradient by name
+                d_inputs = stage.backward(d_outputs, run.cache)
+            for k, g in d_inputs.items():
                 if g is not None:
                     grads[k] = _add_grad(grads.get(k), g)
         return grads

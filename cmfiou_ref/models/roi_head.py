@@ -61,6 +61,7 @@ from typing import Any, Dict, List, Mapping, NamedTuple, Optional
 
 import numpy as np
 
+from .._jit import njit
 from ..checks import InputError, check_float, check_generator
 from ..nn import init as _init
 from ..nn.dense_layers import BatchNorm, fc_layers
@@ -256,6 +257,44 @@ def part_scores_backward(dout: np.ndarray, cache: _PartCache, R: int, size: int)
     return dparts
 
 
+def part_pixels(rois: np.ndarray, size: int, offsets, stride: float, H: int, W: int, dtype) -> np.ndarray:
+    """(P, 2) the distinct (row, column) pixels, row-major, inside an (H, W) map that `part_scores` reads for
+    rois (R, 7): the four bilinear taps of every grid point (ops.interp.bilinear_sample's cells, in the
+    samples' dtype), those outside the map dropped."""
+    xy = part_grid(rois, size, offsets, stride).reshape(-1, 2).astype(dtype)
+    x0 = np.floor(xy[:, 0]).astype(np.int64)
+    y0 = np.floor(xy[:, 1]).astype(np.int64)
+    ys = np.concatenate([y0, y0, y0 + 1, y0 + 1])
+    xs = np.concatenate([x0, x0 + 1, x0, x0 + 1])
+    keep = (ys >= 0) & (ys < H) & (xs >= 0) & (xs < W)
+    lin = np.unique(ys[keep] * W + xs[keep])
+    return np.stack([lin // W, lin % W], axis=1)
+
+
+@njit
+def _part_patches(rows_t, x, ys, xs):
+    """The 3 x 3 (zero-padded) patches of x at pixels (ys, xs), channels-first and transposed for the GEMM."""
+    # rows_t: (9 Ci, P) written, row (ky * 3 + kx) * Ci + ci (conv2d's im2row order); x: (Ci, H, W); ys, xs: (P,)
+    Ci, H, W = x.shape
+    P = ys.shape[0]
+    zero = x.dtype.type(0)
+    for ci in range(Ci):  # one channel plane at a time: its reads stay in cache, the writes run along p
+        for ky in range(3):
+            for kx in range(3):
+                r = (ky * 3 + kx) * Ci + ci
+                for p in range(P):
+                    yy = ys[p] + ky - 1
+                    xx = xs[p] + kx - 1
+                    rows_t[r, p] = x[ci, yy, xx] if (yy >= 0 and yy < H and xx >= 0 and xx < W) else zero
+
+
+class LazyParts(NamedTuple):
+    """Test-time conv_part maps, filled only at the pixels the PART sampling reads (RoIHead._fill_parts)."""
+    maps: np.ndarray  # (B, S², H, W): conv_part's output at the filled pixels, 0 elsewhere (never read)
+    done: np.ndarray  # (B, H, W) bool: the filled pixels
+    x: np.ndarray  # (B, C, H, W) conv_part's input (spatial_features_2d)
+
+
 # ------------------------------------------------------------------------------------------------
 # the head
 
@@ -282,7 +321,7 @@ class HeadCache(NamedTuple):
     iters: List[_IterCache]
     att_og: List
     att_pg: List
-    parts: Any  # conv_part caches
+    parts: Any  # conv_part caches (training), LazyParts (test)
     parts_shape: tuple
     roi_valid: np.ndarray  # (B, R) False for the proposal layer's padding rows (test)
     B: int
@@ -454,7 +493,38 @@ class CPVIOUHead(Stage):
         out, c3 = D.conv1x1(r, self.w_part3)
         return out, (c0, c1, c2, c3)
 
+    def _fill_parts(self, lazy: LazyParts, rois: np.ndarray) -> None:
+        """Compute conv_part (eval mode) at the pixels `part_scores` reads for rois (B, R, 7) and not yet
+        filled: the same 3 x 3 conv (im2row order), BN with running statistics, ReLU and 1 x 1 conv as
+        `_conv_part`, on those pixels only (a frame's 50 rois read ~10 % of the paper config's 200 x 176 map,
+        whose full 256 -> 256 conv is 41 GFLOP). Each value equals the full map's within the GEMM's
+        rounding (the dot products are the same, their blocking may differ)."""
+        B, C, H, W = lazy.x.shape
+        dt = lazy.maps.dtype
+        w2 = np.ascontiguousarray(self.w_part0.transpose(2, 3, 1, 0)).reshape(9 * C, C)  # (9 Ci, Co), as conv2d
+        for b in range(B):
+            pix = part_pixels(rois[b], self.part_size, self.part_offsets, self.part_stride, H, W, dt)
+            pix = pix[~lazy.done[b, pix[:, 0], pix[:, 1]]]
+            if pix.shape[0] == 0:
+                continue
+            ys, xs = np.ascontiguousarray(pix[:, 0]), np.ascontiguousarray(pix[:, 1])
+            rows_t = np.empty((9 * C, ys.shape[0]), dt)
+            _part_patches(rows_t, np.ascontiguousarray(lazy.x[b]), ys, xs)
+            a = np.empty((C, ys.shape[0]), dt)
+            np.matmul(w2.T, rows_t, out=a)  # forward: a[co, p] = sum_k w2[k, co] * rows_t[k, p]
+            bn = self.bn_part
+            y, _ = batch_norm2d(a[None, :, :, None], bn.weight, bn.bias, bn.running_mean, bn.running_var,
+                                training=False, momentum=PART_BN_MOMENTUM, eps=PART_BN_EPS)
+            r, _ = D.relu(y)
+            out, _ = D.conv1x1(r, self.w_part3)  # (1, S², P, 1)
+            lazy.maps[b][:, ys, xs] = out[0, :, :, 0]
+            lazy.done[b, ys, xs] = True
+
     def _conv_part_backward(self, dout, caches):
+        if isinstance(caches, LazyParts):
+            # a test-time forward computed only the sampled pixels: the full eval-mode map's caches now (its
+            # values there equal the lazy ones within rounding; dout is zero everywhere else)
+            caches = self._conv_part(caches.x, False)[1]
         c0, c1, c2, c3 = caches
         dr, dw3, _ = D.conv1x1_backward(dout, c3)
         self.params.accumulate_grad(self.scope.name("conv_part.3.weight"), dw3)
@@ -527,7 +597,12 @@ class CPVIOUHead(Stage):
             if "gt_boxes" not in inputs:
                 raise InputError("roi_head: training needs gt_boxes")
             gt = np.asarray(inputs["gt_boxes"], np.float64).reshape(B, -1, 8)
-        parts, parts_cache = self._conv_part(sf2d[:B] if views else sf2d, training)
+        x_part = sf2d[:B] if views else sf2d
+        if training:  # batch statistics over the whole map: the full convolution
+            parts, parts_cache = self._conv_part(x_part, training)
+        else:  # running statistics: every pixel is independent, so only the sampled ones are computed
+            parts = np.zeros((x_part.shape[0], self.part_size ** 2) + x_part.shape[2:], dt)
+            parts_cache = LazyParts(parts, np.zeros((x_part.shape[0],) + x_part.shape[2:], bool), x_part)
 
         iters: List[_IterCache] = []
         shared_og, shared_pg = [], []
@@ -550,6 +625,8 @@ class CPVIOUHead(Stage):
             f3, f3_rows = self._view_features(feats, B, view, n_views)
             f3m, f3m_rows = self._view_features(feats_mm, B, view, n_views) if self.mm else (None, None)
             rois_score = _map_boxes(cur_rois, tp, i, 0).astype(dt) if (views and i >= 1) else cur_rois
+            if not training:
+                self._fill_parts(parts_cache, rois_score)
             part, pc = part_scores(parts, rois_score, self.part_size, self.part_offsets, self.part_stride)
             pooled, gc = self.grid_pool.forward(cur_rois, f3, strides, training)
             pooled_mm = gcm = fc_pg = cur_pg = None

@@ -861,14 +861,11 @@ def _find_cblas():
     import ctypes
     import os
 
+    from .._platform import openblas_libraries
+
     if os.environ.get("CMFIOU_REF_NO_CBLAS") == "1":
         return None
-    try:
-        with open("/proc/self/maps", encoding="utf-8") as f:
-            paths = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and ln.split()[-1].startswith("/")})
-    except OSError:
-        return None
-    for path in paths:
+    for path in openblas_libraries():
         try:
             lib = ctypes.CDLL(path)
         except OSError:
