@@ -63,7 +63,7 @@ from ..checks import InputError
 from ..data.augment import undo_world_points
 from ..nn import sparse as nsp
 from ..nn.params import Scope
-from ..nn.sparse_layers import BatchNorm1d, PostActBlock, alias_subm_rulebook
+from ..nn.sparse_layers import BatchNorm1d, PostActBlock
 from ..ops.interp import gather_2d, gather_2d_backward, scatter_mean_2d, scatter_mean_2d_backward
 from ..ops.rulebook import Rulebook
 
@@ -259,7 +259,6 @@ class ResConvBlock:
             t2 = nsp.SparseTensor(d3.features, rb.in_indices, self.grid_shape(), x.batch_size,
                                   {"2dsubm1" + self.key: rb, "2dsubm2" + self.key: rb}, check=False)
         d2, c21 = self.d2_conv1.forward(t2, training)
-        alias_subm_rulebook(d2, "2dsubm2" + self.key, "2dsubm1" + self.key)
         d2, c22 = self.d2_conv2.forward(d2, training)
         if c_scatter is not None:
             g, c_gather = gather_2d(d2.features, inverse)
@@ -267,7 +266,6 @@ class ResConvBlock:
             g, c_gather = d2.features, None
         d3 = d3.replace_feature(d3.features + g)
         d3, c_mid = self.mid_norm_fn.forward(d3, training)
-        alias_subm_rulebook(d3, "3dsubm2" + self.key, "3dsubm1" + self.key)
         d3, c3 = self.d3_conv3.forward(d3, training)
         out, c4 = self.d3_conv4.forward(d3, training)
         out, c_add = nsp.add(out, x)

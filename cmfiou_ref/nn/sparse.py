@@ -93,6 +93,26 @@ def _same_sites(rb_sites, rb_shape, x: SparseTensor, what: str, key: str):
                          f"({rb_sites.shape[0]} vs {x.indices.shape[0]} sites, or another order)")
 
 
+def _equal_rulebook(x: SparseTensor, kind: str, kernel_size, stride, padding, dilation) -> Optional[Rulebook]:
+    """A rulebook x.indice_dict already holds for x's own sites with this kind and geometry, or None.
+
+    Upstream gives some convolutions on the same sites and geometry different keys (S2D's down convs and
+    the main path's, ResVC's 3dsubm1 / 3dsubm2, its d3_conv1 / resnet_layer pair), so spconv builds the
+    same pairs again; a rulebook is a pure function of (sites, shape, batch size, geometry), so the one
+    already built serves (saved ~30 ms of the `paper` first stage's 170 ms of rulebooks)."""
+    D = x.ndim
+    k, s, p, d = (as_tuple("kernel_size", kernel_size, D, 1), as_tuple("stride", stride, D, 1),
+                  as_tuple("padding", padding, D, 0), as_tuple("dilation", dilation, D, 1))
+    for rb in x.indice_dict.values():
+        if (rb.kind != kind or rb.kernel_size != k or rb.dilation != d or rb.in_shape != x.spatial_shape
+                or rb.batch_size != x.batch_size or (kind != "subm" and (rb.stride != s or rb.padding != p))):
+            continue
+        if rb.in_indices is x.indices or (rb.in_indices.shape == x.indices.shape
+                                          and np.array_equal(rb.in_indices, x.indices)):
+            return rb
+    return None
+
+
 def _run(x: SparseTensor, weight, bias, rb: Rulebook):
     out, cache = _sc.sparse_conv(x.features, weight, rb, bias)
     y = SparseTensor(out, rb.out_indices, rb.out_shape, x.batch_size, x.indice_dict, check=False)
@@ -126,7 +146,9 @@ def subm_conv(x: SparseTensor, weight: np.ndarray, bias: Optional[np.ndarray] = 
                              f"and dilation {rb.dilation}, not a subm rulebook with kernel {k} and dilation {dil}")
         _same_sites(rb.in_indices, rb.in_shape, x, "input", indice_key)
     else:
-        rb = build_rulebook(x.indices, x.spatial_shape, x.batch_size, k, subm=True, dilation=dilation)
+        rb = _equal_rulebook(x, "subm", k, 1, 0, dilation)
+        if rb is None:
+            rb = build_rulebook(x.indices, x.spatial_shape, x.batch_size, k, subm=True, dilation=dilation)
         if indice_key is not None:
             x.indice_dict[indice_key] = rb
     return _run(x, weight, bias, rb)
@@ -149,8 +171,11 @@ def sparse_conv(x: SparseTensor, weight: np.ndarray, bias: Optional[np.ndarray] 
     weight = check_float("weight", weight)
     if weight.ndim != x.ndim + 2:
         raise InputError(f"weight: expected {x.ndim + 2} axes (Co, *k, Ci), got shape {tuple(weight.shape)}")
-    rb = build_rulebook(x.indices, x.spatial_shape, x.batch_size, tuple(weight.shape[1:-1]), subm=False,
-                        stride=stride, padding=padding, dilation=dilation)
+    k = tuple(weight.shape[1:-1])
+    rb = _equal_rulebook(x, "conv", k, stride, padding, dilation)
+    if rb is None:
+        rb = build_rulebook(x.indices, x.spatial_shape, x.batch_size, k, subm=False, stride=stride,
+                            padding=padding, dilation=dilation)
     if indice_key is not None:
         x.indice_dict[indice_key] = rb
     return _run(x, weight, bias, rb)

@@ -21,9 +21,8 @@ Layers (upstream `pcdet/models/backbones_3d/vc_enhance_backbone.py` / spconv nam
 - `PostActBlock`: upstream `post_act_block`, conv -> BN -> ReLU as `<leaf>.0` (conv), `<leaf>.1` (BN).
 - `Sequential`: a list of layers run in order (spconv.SparseSequential), backward in reverse.
 
-`alias_subm_rulebook(x, key, source_key)`: upstream gives some subm convs on the same sites different
-keys (ResVC's 3dsubm1 / 3dsubm2, 2dsubm1 / 2dsubm2), so spconv builds the same rulebook twice; aliasing
-the second key to the first one's rulebook gives the same pairs without the rebuild.
+Subm convs that upstream keys differently on the same sites (ResVC's 3dsubm1 / 3dsubm2, 2dsubm1 / 2dsubm2)
+share one rulebook through nn.sparse's lookup of an equal rulebook (spconv builds it twice).
 """
 
 from __future__ import annotations
@@ -43,16 +42,6 @@ from .params import Scope
 BN_EPS = 1e-3
 BN_MOMENTUM = 0.01
 CONV_TYPES = ("subm", "spconv", "inverseconv")
-
-
-def alias_subm_rulebook(x: nsp.SparseTensor, key: str, source_key: str) -> None:
-    """Let `key` use the subm rulebook `source_key` holds for x's own sites (no-op otherwise)."""
-    rb = x.indice_dict.get(source_key)
-    if key in x.indice_dict or rb is None or rb.kind != "subm":
-        return
-    if rb.in_indices is x.indices or (rb.in_indices.shape == x.indices.shape
-                                      and np.array_equal(rb.in_indices, x.indices)):
-        x.indice_dict[key] = rb
 
 
 class SparseConv:
@@ -166,5 +155,4 @@ class Sequential:
         return dy
 
 
-__all__ = ["SparseConv", "BatchNorm1d", "PostActBlock", "Sequential", "alias_subm_rulebook",
-           "BN_EPS", "BN_MOMENTUM"]
+__all__ = ["SparseConv", "BatchNorm1d", "PostActBlock", "Sequential", "BN_EPS", "BN_MOMENTUM"]
