@@ -42,6 +42,11 @@ def finite_scans_at_boundaries():
         _SCAN_FINITE.reset(token)
 
 
+def _raise_non_finite(name: str, x: np.ndarray):
+    bad = np.argwhere(~np.isfinite(x))[0]
+    raise NonFiniteError(f"{name}: expected finite values, got {x[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+
+
 def check_finite_tree(what: str, value) -> None:
     """NonFiniteError naming `what` (and the key / index path) when a float array in `value` holds NaN /
     inf: ndarrays, objects with a `features` array (sparse tensors), dicts, lists and tuples of those;
@@ -51,8 +56,7 @@ def check_finite_tree(what: str, value) -> None:
         name, v = stack.pop()
         if isinstance(v, np.ndarray):
             if v.dtype.kind == "f" and v.size and not np.isfinite(v).all():
-                bad = np.argwhere(~np.isfinite(v))[0]
-                raise NonFiniteError(f"{name}: non-finite value {v[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+                _raise_non_finite(name, v)
         elif isinstance(v, dict):
             stack.extend((f"{name}[{k!r}]", x) for k, x in v.items())
         elif isinstance(v, (list, tuple)):
@@ -95,8 +99,7 @@ def check_array(name: str, x, shape=None, dtype=None, kind=None, finite=None, al
     if finite is None:
         finite = x.dtype.kind == "f" and _SCAN_FINITE.get()
     if finite and x.dtype.kind == "f" and x.size and not np.isfinite(x).all():
-        bad = np.argwhere(~np.isfinite(x))[0]
-        raise InputError(f"{name}: expected finite values, got {x[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
+        _raise_non_finite(name, x)
     return x
 
 

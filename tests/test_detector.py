@@ -216,7 +216,7 @@ def test_finite_scans_move_to_the_stage_boundaries(tiny, small_batch):
     v = batch["voxels"].copy()
     v[0, 0, 0] = np.inf
     batch["voxels"] = v
-    with pytest.raises(NonFiniteError, match=r"vfe: batch\['voxels'\].*inf"):
+    with pytest.raises(NonFiniteError, match=r"vfe: batch\[.voxels.\]: expected finite values, got inf"):
         det.forward(batch, training=False, to_stage="dense_head")
     # an overflow inside a stage is caught at its output, naming it
     # a conv and the deblock after it: 1e-3 * 3e38 * 3e38 overflows to +inf (a NaN would die in the ReLU)

@@ -496,9 +496,9 @@ class CPVIOUHead(Stage):
     def _fill_parts(self, lazy: LazyParts, rois: np.ndarray) -> None:
         """Compute conv_part (eval mode) at the pixels `part_scores` reads for rois (B, R, 7) and not yet
         filled: the same 3 x 3 conv (im2row order), BN with running statistics, ReLU and 1 x 1 conv as
-        `_conv_part`, on those pixels only (a frame's 50 rois read ~10 % of the paper config's 200 x 176 map,
-        whose full 256 -> 256 conv is 41 GFLOP). Each value equals the full map's within the GEMM's
-        rounding (the dot products are the same, their blocking may differ)."""
+        `_conv_part`, on those pixels only (KITTI 000000: the `paper` config's 50 rois over 3 iterations
+        read 2.9 % of its 200 x 176 map, whose full 256 -> 256 conv is 41 GFLOP). Each value equals the
+        full map's within the GEMMs' rounding (the same dot products; their blocking may differ)."""
         B, C, H, W = lazy.x.shape
         dt = lazy.maps.dtype
         w2 = np.ascontiguousarray(self.w_part0.transpose(2, 3, 1, 0)).reshape(9 * C, C)  # (9 Ci, Co), as conv2d
