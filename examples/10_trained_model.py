@@ -11,10 +11,10 @@ What it shows:
 
 Making the bundle again (maintainers; about an hour on 2 cores, resumable):
     python examples/10_trained_model.py --reproduce RUN_DIR [--write-bundle]
-runs the card's training commands into RUN_DIR (the first stage, when the card has one, into
-RUN_DIR/pretrain; each continued with --resume when its folder holds a run), then
+runs the card's training commands into RUN_DIR (its earlier phases, first the first stage alone, into
+RUN_DIR/phase<k>; each continued with --resume when its folder holds a run), then
 `cmfiou-ref detect` + `cmfiou-ref eval` on the card's test scenes, and with --write-bundle writes
-cmfiou_ref/weights/tiny.{npz,json} and tiny_log.jsonl.gz (cmfiou_ref.weights.bundle.write_bundle).
+cmfiou_ref/weights/tiny.{npz,json} and the logs (cmfiou_ref.weights.bundle.write_bundle).
 
 Run: python examples/10_trained_model.py [--out DIR] [--frames N] [--seed S]
 """
@@ -49,9 +49,8 @@ TEST_FRAMES = 200
 
 def print_card(card):
     print(f"bundled model: {card['name']} ({card['checkpoint']}, sha256 {card['checkpoint_sha256'][:12]}...)")
-    if "pretrain" in card:
-        pre = card["pretrain"]
-        print(f"  first stage: {pre['command']}  ({pre['iterations']} iterations, {pre['training_time_s'] / 60:.0f} min)")
+    for k, ph in enumerate(card.get("phases", []), 1):
+        print(f"  phase {k}: {ph['command']}  ({ph['iterations']} iterations, {ph['training_time_s'] / 60:.0f} min)")
     print(f"  trained with: {card['command']}")
     m = card.get("machine", {})
     if "training_time_s" in card:
@@ -131,13 +130,14 @@ def _last_epoch(run_dir):
 
 
 def reproduce(card, run_dir, write):
-    """The card's training commands into run_dir (the first stage into run_dir/pretrain when the card has one;
-    each resumed when there), the test detect + eval, the bundle."""
-    pre_dir = None
-    if "pretrain" in card:
-        pre_dir = os.path.join(run_dir, "pretrain")
-        _train(card["pretrain"]["command"], pre_dir)
-    _train(card["command"], run_dir, _last_epoch(pre_dir) if pre_dir else None)
+    """The card's training commands into run_dir (its earlier phases into run_dir/phase<k>, each from the
+    previous one's last checkpoint; each resumed when there), the test detect + eval, the bundle."""
+    phase_dirs, previous = [], None
+    for k, ph in enumerate(card.get("phases", []), 1):
+        phase_dirs.append(os.path.join(run_dir, f"phase{k}"))
+        _train(ph["command"], phase_dirs[-1], previous)
+        previous = _last_epoch(phase_dirs[-1])
+    _train(card["command"], run_dir, previous)
     ck = _last_epoch(run_dir)
     test_dir = os.path.join(run_dir, "test")
     det_cmd = ["cmfiou-ref", "detect", "--synthetic", str(TEST_FRAMES), "--seed", str(TEST_SEED), "--ckpt", ck,
@@ -155,10 +155,9 @@ def reproduce(card, run_dir, write):
 
         test = {"frames": TEST_FRAMES, "stream_seed": TEST_SEED, "detect": " ".join(det_cmd[:-5] + ["--ckpt", "CKPT"]),
                 "eval": "cmfiou-ref eval --gt-dir OUT/label_2 --pred-dir OUT/data --split OUT/frames.txt"}
-        pre = card.get("pretrain")
+        phases = [(d, ph["command"]) for d, ph in zip(phase_dirs, card.get("phases", []))]
         new = write_bundle(run_dir, card["name"], command=card["command"], test_eval=os.path.join(test_dir, "eval.json"),
-                           test=test, notes=card.get("notes"), pretrain_run=pre_dir,
-                           pretrain_command=pre["command"] if pre else None)
+                           test=test, notes=card.get("notes"), phases=phases)
         print("wrote the bundle:", new["checkpoint"], new["checkpoint_sha256"][:12])
 
 

@@ -410,10 +410,15 @@ def test_first_stage_run_then_pretrained_whole_run(small_cfg, reference, tmp_pat
     from cmfiou_ref.weights.bundle import write_bundle
 
     card = write_bundle(str(s2), "small", command="cmfiou-ref train ... --pretrained S1", checkpoint=r2.checkpoint,
-                        out_dir=str(tmp_path / "w"), pretrain_run=str(s1), pretrain_command="cmfiou-ref train --stage ...")
-    assert card["pretrain"]["iterations"] == 4 and card["pretrain"]["checkpoint_sha256"] == _sha(r.checkpoint)
-    assert card["pretrain"]["val_curve"][-1]["epoch"] == 2 and card["iterations"] == 1
-    assert (tmp_path / "w" / "small_pretrain_log.jsonl.gz").exists()
+                        out_dir=str(tmp_path / "w"), phases=[(str(s1), "cmfiou-ref train --stage ...")])
+    (phase,) = card["phases"]
+    assert phase["iterations"] == 4 and phase["checkpoint_sha256"] == _sha(r.checkpoint)
+    assert phase["val_curve"][-1]["epoch"] == 2 and card["iterations"] == 1
+    assert phase["command"] == "cmfiou-ref train --stage ..." and phase["log"] == "small_phase1_log.jsonl.gz"
+    assert (tmp_path / "w" / "small_phase1_log.jsonl.gz").exists()
+    with pytest.raises(ValueError, match=r"phases\[0\]: the command"):
+        write_bundle(str(s2), "small", command="c", checkpoint=r2.checkpoint, out_dir=str(tmp_path / "w2"),
+                     phases=[(str(s1), "")])
 
     with pytest.raises(InputError, match="stage: expected one of dense_head"):
         loop.train(_tc(small_cfg, tmp_path / "x", stage="rpn"))

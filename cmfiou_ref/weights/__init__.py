@@ -3,12 +3,12 @@
 One model per config that has one, beside it its model card and training log:
     tiny.npz            the `tiny` detector's parameters and buffers (a params-only cmfiou-ref checkpoint,
                         train.checkpoint format: pickle-free, sha256-verified, its config in the header)
-    tiny.json           the model card: the exact training commands (the first-stage run under
-                        "pretrain", then the whole detector's), the machine and the time they took, the
+    tiny.json           the model card: the exact training commands (the earlier runs under "phases",
+                        first to last, then the final run's), the machine and the time they took, the
                         val AP after every epoch and the AP table on the held-out test scenes
                         (synthetic stream seed + train.loop.TEST_STREAM_OFFSET, never trained on)
     tiny_log.jsonl.gz   the training log (every loss term of every step, train.loop's log.jsonl);
-                        tiny_pretrain_log.jsonl.gz the first-stage run's
+                        tiny_phase<k>_log.jsonl.gz the earlier phases' logs
 The weights were trained on synthetic scenes only (cmfiou_ref.data.synthetic); on real KITTI frames they
 are a demonstration, not a KITTI model.
 

@@ -16,7 +16,7 @@ import io
 import json
 import os
 import platform
-from typing import Any, Dict, List, Mapping, Optional
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from ..npz import atomic_write_bytes, atomic_write_text, sha256_file
 
@@ -69,8 +69,7 @@ def _gzip_bytes(data: bytes) -> bytes:
 def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[str] = None,
                  test: Optional[Mapping[str, Any]] = None, training_time_s: Optional[float] = None,
                  out_dir: Optional[str] = None, notes: Optional[str] = None,
-                 checkpoint: Optional[str] = None, pretrain_run: Optional[str] = None,
-                 pretrain_command: Optional[str] = None) -> Dict[str, Any]:
+                 checkpoint: Optional[str] = None, phases: Sequence[Tuple[str, str]] = ()) -> Dict[str, Any]:
     """Write <name>.npz, <name>.json, <name>_log.jsonl.gz from the finished run `run_dir`; returns the card.
 
     Args:
@@ -83,10 +82,11 @@ def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[s
         test: what those frames are (stream seed, count, command lines), recorded as given.
         training_time_s: the run's wall time; None: from the files' times (run.json to the last
             checkpoint, data generation and epoch evaluations included).
-        pretrain_run, pretrain_command: the first-stage run (`train --stage dense_head`) whose checkpoint
-            the run started from (`--pretrained`) and its command: the card gains "pretrain" (its command,
-            settings, iterations, time, val curve, log <name>_pretrain_log.jsonl.gz) and its time counts
-            in training_time_s.
+        phases: the earlier runs of a multi-phase recipe, first to last, as (run_dir, command): each run
+            started from the previous one's last checkpoint (`--pretrained`; the first e.g. the first
+            stage alone, `--stage dense_head`) and run_dir from the last one's. The card gains "phases"
+            (per phase its command, settings, iterations, time, val curve, log <name>_phase<k>_log.jsonl.gz)
+            and their times count in training_time_s.
     """
     from ..train.checkpoint import save_checkpoint
     from ..train.loop import LOG_FILE
@@ -99,12 +99,13 @@ def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[s
     if training_time_s is None:
         training_time_s = _wall_time(run_dir, last)
     bn = (ck.header.get("extra") or {}).get("precise_bn")
-    pre = None
-    if pretrain_run is not None:
-        if not pretrain_command:
-            raise ValueError("pretrain_command: the first-stage run's command is needed with pretrain_run")
-        pre = _run_summary(pretrain_run)
-        training_time_s = float(training_time_s) + pre["training_time_s"]
+    earlier = []
+    for k, (phase_dir, phase_command) in enumerate(phases, 1):
+        if not phase_command:
+            raise ValueError(f"phases[{k - 1}]: the command of the run in {phase_dir!r} is needed")
+        earlier.append(({"command": phase_command, **_run_summary(phase_dir), "log": f"{name}_phase{k}_log.jsonl.gz"},
+                        phase_dir))
+        training_time_s = float(training_time_s) + earlier[-1][0]["training_time_s"]
     os.makedirs(out_dir, exist_ok=True)
     npz = os.path.join(out_dir, f"{name}.npz")
     extra = {"command": command, "settings": settings, "trained_on": "synthetic scenes (cmfiou_ref.data.synthetic)"}
@@ -112,9 +113,9 @@ def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[s
                     iteration=int(ck.header["iteration"]), extra=extra)
     with open(os.path.join(run_dir, LOG_FILE), "rb") as f:
         atomic_write_bytes(os.path.join(out_dir, f"{name}_log.jsonl.gz"), _gzip_bytes(f.read()))
-    if pre is not None:
-        with open(os.path.join(pretrain_run, LOG_FILE), "rb") as f:
-            atomic_write_bytes(os.path.join(out_dir, f"{name}_pretrain_log.jsonl.gz"), _gzip_bytes(f.read()))
+    for phase, phase_dir in earlier:
+        with open(os.path.join(phase_dir, LOG_FILE), "rb") as f:
+            atomic_write_bytes(os.path.join(out_dir, phase["log"]), _gzip_bytes(f.read()))
     card: Dict[str, Any] = {
         "name": name, "config": name, "checkpoint": f"{name}.npz", "checkpoint_sha256": sha256_file(npz),
         "log": f"{name}_log.jsonl.gz", "command": command, "settings": settings,
@@ -125,8 +126,8 @@ def write_bundle(run_dir: str, name: str, *, command: str, test_eval: Optional[s
         "metric": "KITTI 3D AP R40, moderate, standard overlaps (Car 0.7, Pedestrian 0.5, Cyclist 0.5), percent",
         "val_curve": val_curve(run_dir, epochs, int(run["steps_per_epoch"])),
     }
-    if pre is not None:
-        card["pretrain"] = {"command": pretrain_command, **pre, "log": f"{name}_pretrain_log.jsonl.gz"}
+    if earlier:
+        card["phases"] = [phase for phase, _ in earlier]
     if test_eval is not None:
         with open(test_eval, encoding="utf-8") as f:
             card["test"] = {**(dict(test) if test else {}), "ap": ap_row(json.load(f))}
