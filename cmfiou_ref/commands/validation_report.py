@@ -63,8 +63,13 @@ def machine_info() -> dict:
 
         info["blas"] = [{k: d.get(k) for k in ("internal_api", "version", "architecture", "num_threads")}
                         for d in threadpool_info() if d.get("user_api") == "blas"]
-    except ImportError:
-        info["blas"] = None
+    except ImportError:  # numpy's own OpenBLAS, asked directly (cmfiou_ref._platform)
+        from .._platform import openblas_corename
+
+        core = openblas_corename()
+        info["blas"] = None if core is None else [
+            {"internal_api": "openblas", "version": "(numpy's)", "architecture": core,
+             "num_threads": os.environ.get("OPENBLAS_NUM_THREADS", "default")}]
     return info
 
 
