@@ -47,13 +47,22 @@ def allocator_tuned() -> bool:
 
 
 def openblas_libraries() -> list:
-    """The paths of the OpenBLAS libraries this process has loaded (numpy's own), from /proc/self/maps;
-    [] where that cannot be read (not Linux)."""
+    """ctypes handles of the OpenBLAS libraries this process has loaded (numpy's own, found in
+    /proc/self/maps); [] where that cannot be read (not Linux). ops.dense takes its cblas GEMM from them."""
+    import ctypes
+
     try:
         with open("/proc/self/maps", encoding="utf-8") as f:
-            return sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and ln.split()[-1].startswith("/")})
+            paths = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and ln.split()[-1].startswith("/")})
     except OSError:
         return []
+    libs = []
+    for path in paths:
+        try:
+            libs.append(ctypes.CDLL(path))
+        except OSError:
+            continue
+    return libs
 
 
 def openblas_corename() -> str | None:
@@ -62,11 +71,7 @@ def openblas_corename() -> str | None:
 
     import numpy  # noqa: F401 - loads the library
 
-    for path in openblas_libraries():
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
+    for lib in openblas_libraries():
         for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename64_",
                      "openblas_get_corename"):
             fn = getattr(lib, name, None)

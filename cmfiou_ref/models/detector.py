@@ -166,7 +166,7 @@ class Detector:
             raise InputError(f"batch: expected a dict, got {type(batch).__name__}")
         out = dict(batch)
         runs = []
-        produced = set()
+        scanned = set()  # keys whose values are known finite: each batch key and each output scanned once
         for stage in self._slice(from_stage, to_stage):
             inputs = self._inputs(stage, out, training)
             kw = {}
@@ -174,13 +174,14 @@ class Detector:
                 kw["rng"] = rng
             # finite scans at the stage's boundaries instead of inside every op (checks.finite_scans_at_boundaries)
             for k, v in inputs.items():
-                if k not in produced:
+                if k not in scanned:
                     check_finite_tree(f"{stage.name}: batch[{k!r}]", v)
+                    scanned.add(k)
             with finite_scans_at_boundaries():
                 outputs, cache = stage.forward(inputs, training, **kw)
             for k, v in outputs.items():
                 check_finite_tree(f"{stage.name}: output {k!r}", v)
-            produced.update(outputs)
+            scanned.update(outputs)
             out.update(outputs)
             runs.append(StageRun(stage.name, outputs, cache))
         return out, runs

@@ -214,10 +214,9 @@ class ResConvBlock:
                                        padding=padding, indice_key="spconv_down" + key, **blk)
         self.resnet_layer = None
         if self.residual:
-            # same geometry and input as d3_conv1: runs on its rulebook (same output sites, as spconv)
+            # same geometry and input as d3_conv1: nn.sparse finds its rulebook (same output sites, as spconv)
             self.resnet_layer = PostActBlock(scope, "resnet_layer", c1, mid, 3, conv_type="spconv", stride=2,
-                                             padding=1, indice_key="res" + key, rulebook_from="3dspconv" + key,
-                                             **blk)
+                                             padding=1, indice_key="res" + key, **blk)
         self.d3_conv1 = PostActBlock(scope, "d3_conv1", c1, mid, 3, conv_type="spconv", stride=2, padding=1,
                                      indice_key="3dspconv" + key, **blk)
         self.d3_conv2 = PostActBlock(scope, "d3_conv2", mid, mid, 3, conv_type="subm", indice_key="3dsubm1" + key,

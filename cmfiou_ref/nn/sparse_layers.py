@@ -13,16 +13,15 @@ Layers (upstream `pcdet/models/backbones_3d/vc_enhance_backbone.py` / spconv nam
 - `SparseConv`: SubMConv{2,3}d ("subm"), SparseConv{2,3}d ("spconv"), SparseInverseConv{2,3}d
   ("inverseconv"); bias-free (every upstream backbone conv is); weight (Co, *k, Ci) spconv 2.x layout,
   torch's default init (kaiming_uniform, a = sqrt(5), fan_in = Ci * prod(k)), as spconv's
-  reset_parameters. `rulebook_from=` runs a strided conv on the rulebook another key already holds for
-  the same input sites and geometry (ResVC's d3_conv1 / resnet_layer pair: same output sites, so the
-  pairs are built once).
+  reset_parameters.
 - `BatchNorm1d`: over the V rows, upstream eps 1e-3 / momentum 0.01; running statistics updated in place
   and `num_batches_tracked` incremented in training, as torch.
 - `PostActBlock`: upstream `post_act_block`, conv -> BN -> ReLU as `<leaf>.0` (conv), `<leaf>.1` (BN).
 - `Sequential`: a list of layers run in order (spconv.SparseSequential), backward in reverse.
 
-Subm convs that upstream keys differently on the same sites (ResVC's 3dsubm1 / 3dsubm2, 2dsubm1 / 2dsubm2)
-share one rulebook through nn.sparse's lookup of an equal rulebook (spconv builds it twice).
+Convs that upstream keys differently on the same sites and geometry (ResVC's 3dsubm1 / 3dsubm2, 2dsubm1 /
+2dsubm2, its d3_conv1 / resnet_layer pair) share one rulebook through nn.sparse's lookup of an equal
+rulebook (spconv builds it twice).
 """
 
 from __future__ import annotations
@@ -32,7 +31,6 @@ from typing import List, NamedTuple, Optional, Sequence
 import numpy as np
 
 from ..checks import InputError
-from ..ops import sparse_conv as _sc
 from ..ops.rulebook import as_tuple
 from . import init
 from . import sparse as nsp
@@ -49,7 +47,7 @@ class SparseConv:
 
     def __init__(self, scope: Scope, leaf: str, ci: int, co: int, kernel_size, *, conv_type: str,
                  stride=1, padding=0, indice_key: Optional[str] = None, ndim: int = 3,
-                 rulebook_from: Optional[str] = None, rng: np.random.Generator, dtype=np.float32):
+                 rng: np.random.Generator, dtype=np.float32):
         if conv_type not in CONV_TYPES:
             raise InputError(f"conv_type: expected one of {CONV_TYPES}, got {conv_type!r}")
         if conv_type == "inverseconv" and indice_key is None:
@@ -60,19 +58,10 @@ class SparseConv:
         self.stride = as_tuple("stride", stride, ndim, 1)
         self.padding = as_tuple("padding", padding, ndim, 0)
         self.indice_key = indice_key
-        self.rulebook_from = rulebook_from
         self.params = scope.params
         self.name = scope.name(f"{leaf}.weight")
         w = init.kaiming_uniform(rng, (co,) + k + (ci,), layout="spconv", dtype=dtype)
         self.weight = scope.add(f"{leaf}.weight", w)
-
-    def _shared_rulebook(self, x: nsp.SparseTensor):
-        rb = x.indice_dict.get(self.rulebook_from) if self.rulebook_from is not None else None
-        if (rb is None or rb.kind != "conv" or rb.kernel_size != self.kernel_size or rb.stride != self.stride
-                or rb.padding != self.padding or rb.in_shape != x.spatial_shape
-                or not (rb.in_indices is x.indices or np.array_equal(rb.in_indices, x.indices))):
-            return None
-        return rb
 
     def forward(self, x: nsp.SparseTensor, training: bool = False):
         w = self.weight
@@ -80,14 +69,7 @@ class SparseConv:
             return nsp.subm_conv(x, w, indice_key=self.indice_key)
         if self.conv_type == "inverseconv":
             return nsp.inverse_conv(x, w, indice_key=self.indice_key)
-        rb = self._shared_rulebook(x)
-        if rb is None:
-            return nsp.sparse_conv(x, w, stride=self.stride, padding=self.padding, indice_key=self.indice_key)
-        out, cache = _sc.sparse_conv(x.features, w, rb)
-        if self.indice_key is not None and self.indice_key not in x.indice_dict:
-            x.indice_dict[self.indice_key] = rb
-        y = nsp.SparseTensor(out, rb.out_indices, rb.out_shape, x.batch_size, x.indice_dict, check=False)
-        return y, nsp.ConvCache(cache)
+        return nsp.sparse_conv(x, w, stride=self.stride, padding=self.padding, indice_key=self.indice_key)
 
     def backward(self, dy: np.ndarray, cache) -> np.ndarray:
         dx, dw, _ = nsp.conv_backward(dy, cache)
@@ -118,10 +100,10 @@ class PostActBlock:
 
     def __init__(self, scope: Scope, leaf: str, ci: int, co: int, kernel_size, *, conv_type: str,
                  stride=1, padding=0, indice_key: Optional[str] = None, ndim: int = 3,
-                 rulebook_from: Optional[str] = None, rng: np.random.Generator, dtype=np.float32):
+                 rng: np.random.Generator, dtype=np.float32):
         s = scope.scope(leaf)
         self.conv = SparseConv(s, "0", ci, co, kernel_size, conv_type=conv_type, stride=stride, padding=padding,
-                               indice_key=indice_key, ndim=ndim, rulebook_from=rulebook_from, rng=rng, dtype=dtype)
+                               indice_key=indice_key, ndim=ndim, rng=rng, dtype=dtype)
         self.bn = BatchNorm1d(s, "1", co, dtype=dtype)
 
     def forward(self, x: nsp.SparseTensor, training: bool):

@@ -865,11 +865,7 @@ def _find_cblas():
 
     if os.environ.get("CMFIOU_REF_NO_CBLAS") == "1":
         return None
-    for path in openblas_libraries():
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
+    for lib in openblas_libraries():
         for prefix, suffix, int_t in (("scipy_cblas_", "64_", ctypes.c_int64), ("cblas_", "64_", ctypes.c_int64),
                                       ("scipy_cblas_", "", ctypes.c_int), ("cblas_", "", ctypes.c_int)):
             try:
