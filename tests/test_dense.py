@@ -550,6 +550,42 @@ def test_bev_backbone_matches_the_layer_by_layer_twin(training, tile):
         D.BEV_TILE_ELEMENTS, D.BEV_IM2ROW_ELEMENTS = old
 
 
+
+@pytest.mark.parametrize("zero_constant", [False, True])
+def test_bev_backbone_eval_computes_each_constant_region_once(zero_constant):
+    # a mostly empty map (as a LiDAR BEV map), two images with different empty regions: the eval path computes
+    # the non-constant pixels and one representative per layer, and must give the full path's values
+    rng = np.random.default_rng(32)
+    layers = _bev_case(rng, np.float64, c_in=5, filters=(4, 6), layer_nums=(2, 2), up=(3, 5), ups=(1, 2))
+    if zero_constant:  # BN shifts so negative that an empty patch's output is ReLU's 0: padding is constant too
+        for blk in layers[0]:
+            for l in blk:
+                l[3][...] = -50.0
+    x = np.zeros((2, 5, 20, 18))
+    x[0, :, 3:5, 4:7] = rng.standard_normal((5, 2, 3))
+    x[1, :, 15:17, 10:12] = rng.standard_normal((5, 2, 2))
+    x[1, 2, 0, 0] = 1.0  # a corner pixel: the patches over the border
+    out, cache = D.bev_backbone(x, _copy_layers(layers), training=False, momentum=0.01, eps=1e-3)
+    full, fcache = D.bev_backbone(x, _copy_layers(layers), training=False, momentum=0.01, eps=1e-3,
+                                  constant_regions=False)
+    np.testing.assert_allclose(out, full, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out, _bev_naive(x, _copy_layers(layers), False), rtol=1e-12, atol=1e-12)
+    computed = [r for r, _ in cache.rows]
+    pixels = [p for _, p in cache.rows]
+    assert pixels == [720] * 3 + [180] * 3 + [720, 180]  # three layers per block, then the two deblocks
+    assert computed[0] < computed[1] < computed[2] < 720  # the constant region shrinks layer by layer
+    if zero_constant:  # with a zero constant, the padding takes part: more of the map stays constant
+        assert computed[5] < 180
+    # the backward recomputes the full path: the gradients of the full path's cache, bit for bit
+    d = rng.standard_normal(out.shape)
+    dx, grads = D.bev_backbone_backward(d, cache)
+    dx_full, grads_full = D.bev_backbone_backward(d, fcache)
+    np.testing.assert_array_equal(dx, dx_full)
+    for a, b in zip([g for blk in grads[0] for l in blk for g in l] + [g for l in grads[1] for g in l],
+                    [g for blk in grads_full[0] for l in blk for g in l] + [g for l in grads_full[1] for g in l]):
+        np.testing.assert_array_equal(a, b)
+
+
 def _with(lay, inp):
     blocks, deblocks = lay
     blocks = [[(inp[f"b{i}.{j}.w"], l[1], inp[f"b{i}.{j}.g"], inp[f"b{i}.{j}.b"], l[4], l[5]) for j, l in enumerate(blk)]
@@ -564,18 +600,22 @@ def test_bev_backbone_float32_within_the_float64_bound_and_bad_input():
     rng = np.random.default_rng(31)
     layers = _bev_case(rng, np.float64, c_in=16, filters=(8, 8), up=(8, 8))
     x = rng.standard_normal((1, 16, 12, 10))
-    o64, _ = D.bev_backbone(x, _copy_layers(layers), training=False, momentum=0.01, eps=1e-3)
+    xs = x * (rng.random((1, 1, 12, 10)) < 0.1)  # mostly empty: the eval path's constant regions
     l32 = tuple(([[tuple(a.astype(np.float32) if isinstance(a, np.ndarray) else a for a in l) for l in blk]
                   for blk in layers[0]], [tuple(a.astype(np.float32) if isinstance(a, np.ndarray) else a for a in l)
                                           for l in layers[1]]))
-    o32, _ = D.bev_backbone(x.astype(np.float32), l32, training=False, momentum=0.01, eps=1e-3)
-    assert o32.dtype == np.float32
-    # first-order bound (testing/bounds.py): the net run on |x|, |W| and the BN maps' absolute values, times the
-    # summed gamma_n along the deepest chain (conv 9 * 16 terms, three convs of 9 * 8, the k2 deconv's 8, three
-    # BN roundings per layer), doubled for the float32 rounding of the inputs and weights themselves
-    env = _bev_envelope(x, layers)
-    n_sum = 9 * 16 + 3 * 9 * 8 + 8 + 3 * 5
-    np.testing.assert_array_less(np.abs(o32 - o64), 2 * gamma(n_sum, np.float32) * env + 1e-30)
+    for xi in (x, xs):
+        o64, _ = D.bev_backbone(xi, _copy_layers(layers), training=False, momentum=0.01, eps=1e-3)
+        # first-order bound (testing/bounds.py): the net run on |x|, |W| and the BN maps' absolute values, times
+        # the summed gamma_n along the deepest chain (conv 9 * 16 terms, three convs of 9 * 8, the k2 deconv's 8,
+        # three BN roundings per layer), doubled for the float32 rounding of the inputs and weights themselves
+        env = _bev_envelope(xi, layers)
+        n_sum = 9 * 16 + 3 * 9 * 8 + 8 + 3 * 5
+        for cr in (True, False):
+            o32, _ = D.bev_backbone(xi.astype(np.float32), _copy_layers(l32), training=False, momentum=0.01,
+                                    eps=1e-3, constant_regions=cr)
+            assert o32.dtype == np.float32
+            np.testing.assert_array_less(np.abs(o32 - o64), 2 * gamma(n_sum, np.float32) * env + 1e-30)
     with pytest.raises(ValueError, match="x"):
         D.bev_backbone(np.zeros((0, 16, 12, 10)), _copy_layers(layers), training=False, momentum=0.01, eps=1e-3)
     with pytest.raises(ValueError, match=r"blocks\[0\]\[0\].weight"):

@@ -24,7 +24,8 @@ tests/test_dense.py). Two implementations of the same math, compared by the test
   - fast=True (default): ops.dense.bev_backbone / bev_backbone_backward, the fused channels-last path
     (padded buffers, patch / tap GEMMs, BN + ReLU epilogues writing the next layer's input and the
     concatenation in place), used whenever the deblocks are ConvTranspose2d (upstream's layout) and the
-    batch is not empty;
+    batch is not empty. In eval mode it computes each constant region once (most of a LiDAR BEV map is
+    empty: ops.dense._bev_backbone_eval), the same values within rounding;
   - fast=False (and the fallback): layer by layer through ops.dense.conv2d / conv_transpose2d / relu /
     concat and ops.batchnorm.batch_norm2d.
 Training mode uses batch statistics and updates the running statistics (and num_batches_tracked) in place.

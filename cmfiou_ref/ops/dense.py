@@ -844,6 +844,8 @@ def concat_backward(dout: np.ndarray, cache: ConcatCache) -> List[np.ndarray]:
 #     s*s*Co rows whose epilogue places pixel (b, s y + ky, s x + kx).
 #   - The backward reuses the buffers: the BN + ReLU backward recomputes xhat from the cached conv output,
 #     patches are rebuilt and scattered back (_row2im), taps accumulate into the input gradient in order.
+#   - Eval mode (BN with stored statistics) computes each constant region of a layer once
+#     (`_bev_backbone_eval`, below): the empty part of a LiDAR BEV map and what grows from it.
 # Deterministic: serial kernels, tiles fixed by the geometry, BLAS splitting only its output.
 # ---------------------------------------------------------------------------------------------------
 
@@ -940,6 +942,12 @@ def _padded_rows(B, H, W):
     return B * (H + 2) * (W + 2) + 2
 
 
+def _geo_rows(g, p=None):
+    """The rows of the flat pixel indices p (b H W + i W + j; default every pixel) in the layout g."""
+    p = np.arange(g.B * g.H * g.W) if p is None else p
+    return g.base + (p // (g.H * g.W)) * g.sb + ((p // g.W) % g.H) * g.sy + p % g.W
+
+
 def _padded_buffer(B, H, W, C, dt):
     """An (uninitialised) padded buffer with its border and spare rows zeroed (the epilogue fills the rest)."""
     buf = np.empty((_padded_rows(B, H, W), C), dt)
@@ -979,20 +987,40 @@ def _bev_bn_stats(mean, var, y, B, H, W, sb, sy, base):
 
 
 @njit
-def _bev_bn_relu_forward(dst, y, mean, invstd, weight, bias, B, H, W, sb, sy, base, db, dy, dbase):
-    # dst: (Q', C) padded buffer (pixel at dbase + b*db + i*dy + j); y: (Q, C) conv output (base, sb, sy).
-    # Serial, as every kernel here: a parallel region between multi-threaded BLAS calls makes the two thread
-    # pools compete (measured 5-10x slower on a loaded 2-core machine)
+def _bev_bn_relu_rows(dst, y, rowof, mean, invstd, weight, bias, H, W, db, dy, dbase):
+    # dst: (Q', C) padded buffer, pixel (b, i, j) at dbase + b db + i dy + j; y: (n, C) conv output rows;
+    # rowof: (B H W,) the row of pixel (b, i, j) in y (the full path: its layout's; the eval path: the
+    # representative's for a constant pixel). BN (given mean, invstd) + ReLU
     C = y.shape[1]
-    for bi in range(B * H):
-        b = bi // H
-        i = bi - b * H
-        for j in range(W):
-            q = base + b * sb + i * sy + j
-            r = dbase + b * db + i * dy + j
-            for c in range(C):
-                v = weight[c] * ((y[q, c] - mean[c]) * invstd[c]) + bias[c]
-                dst[r, c] = v if v > 0 else 0.0
+    for p in range(rowof.shape[0]):
+        b = p // (H * W)
+        i = (p // W) % H
+        j = p % W
+        q = rowof[p]
+        r = dbase + b * db + i * dy + j
+        for c in range(C):
+            v = weight[c] * ((y[q, c] - mean[c]) * invstd[c]) + bias[c]
+            dst[r, c] = v if v > 0 else 0.0
+
+
+@njit
+def _bev_up_rows(out, c0, g, rowof, mean, invstd, weight, bias, H, W, s):
+    # out: (B, Ctot, s H, s W) NCHW, channels c0.. written; g: (s s Co, n) the deblock GEMM, channels first,
+    # row (ky s + kx) Co + c; rowof: (B H W,) the column of input pixel (b, i, j), which is output pixel
+    # (b, s i + ky, s j + kx). One (b, c) plane at a time
+    B = out.shape[0]
+    Co = mean.shape[0]
+    for bc in range(B * Co):
+        b = bc // Co
+        c = bc - b * Co
+        for i in range(H):
+            for ky in range(s):
+                o = out[b, c0 + c, s * i + ky]
+                for j in range(W):
+                    q = rowof[(b * H + i) * W + j]
+                    for kx in range(s):
+                        v = weight[c] * ((g[(ky * s + kx) * Co + c, q] - mean[c]) * invstd[c]) + bias[c]
+                        o[s * j + kx] = v if v > 0 else 0.0
 
 
 @njit
@@ -1054,24 +1082,6 @@ def _bev_up_stats(mean, var, g, B, H, W, s, sb, sy, base):
                             acc += d * d
         mean[c] = mu
         var[c] = acc / (B * H * W * s * s)
-
-
-@njit
-def _bev_up_forward(out, c0, g, mean, invstd, weight, bias, B, H, W, s, sb, sy, base):
-    # out: (B, Ctot, s*H, s*W) NCHW, channels c0.. written; g as in _bev_up_stats; one (b, c) plane at a time
-    Co = mean.shape[0]
-    for bc in range(B * Co):
-        b = bc // Co
-        c = bc - b * Co
-        for i in range(H):
-            for ky in range(s):
-                row = g[(ky * s) * Co + c:(ky * s + s) * Co + c:Co]  # the s rows kx = 0..s-1
-                o = out[b, c0 + c, s * i + ky]
-                q0 = base + b * sb + i * sy
-                for j in range(W):
-                    for kx in range(s):
-                        v = weight[c] * ((row[kx, q0 + j] - mean[c]) * invstd[c]) + bias[c]
-                        o[s * j + kx] = v if v > 0 else 0.0
 
 
 @njit
@@ -1208,6 +1218,8 @@ class BEVCache(NamedTuple):
     out: np.ndarray
     x_shape: tuple
     training: bool
+    recompute: Optional[tuple] = None  # eval path: (x, layers, momentum, eps); the backward redoes the full path
+    rows: Optional[list] = None  # eval path: per conv (blocks in order, then deblocks), (rows computed, pixels)
 
 
 def _check_bev_layer(name, layer, dt):
@@ -1219,7 +1231,31 @@ def _check_bev_layer(name, layer, dt):
     return c
 
 
-def bev_backbone(x: np.ndarray, layers, *, training: bool, momentum: float, eps: float):
+def _check_block_layer(bi, li, layer, ci, dt):
+    """Co of blocks[bi][li] reading ci channels (ValueError naming the layer otherwise)."""
+    co = _check_bev_layer(f"blocks[{bi}][{li}]", layer, dt)
+    wgt, stride = layer[:2]
+    if wgt.shape[2:] != (3, 3) or stride < 1 or wgt.shape[1] != ci:
+        raise InputError(f"blocks[{bi}][{li}].weight: expected (Co, {ci}, 3, 3), got {tuple(wgt.shape)}")
+    return co
+
+
+def _check_deblocks(deblocks, ups, dt):
+    """[(Co, H', W')] of the deblocks on the blocks' outputs ups [(Ci, h, w)]; the sizes must agree (torch.cat)."""
+    outs = []
+    for di, (layer, (ci, h, w)) in enumerate(zip(deblocks, ups)):
+        _check_bev_layer(f"deblocks[{di}]", layer, dt)
+        wgt, s = layer[:2]
+        if wgt.shape[2:] != (s, s) or wgt.shape[0] != ci:
+            raise InputError(f"deblocks[{di}].weight: expected ({ci}, Co, {s}, {s}), got {tuple(wgt.shape)}")
+        outs.append((wgt.shape[1], s * h, s * w))
+    if len({o[1:] for o in outs}) != 1:
+        raise InputError(f"x: the deblock outputs have different sizes {[o[1:] for o in outs]} (torch.cat fails too)")
+    return outs
+
+
+def bev_backbone(x: np.ndarray, layers, *, training: bool, momentum: float, eps: float,
+                 constant_regions: bool = True):
     """The fused BaseBEVBackbone forward (see the section comment above).
 
     Args:
@@ -1229,6 +1265,8 @@ def bev_backbone(x: np.ndarray, layers, *, training: bool, momentum: float, eps:
             stride 1; deblocks[i] = (weight (Ci, Co, s, s), s, bn ...), ConvTranspose2d kernel = stride = s.
         training: batch statistics (running statistics updated in place) or running statistics.
         momentum, eps: BatchNorm2d's.
+        constant_regions: in eval mode, compute each constant region once (`_bev_backbone_eval`, the same
+            values within rounding); False runs every pixel. Training always runs every pixel.
 
     Returns:
         out (B, sum Co of the deblocks, H', W') and the cache for `bev_backbone_backward`.
@@ -1241,6 +1279,8 @@ def bev_backbone(x: np.ndarray, layers, *, training: bool, momentum: float, eps:
     B, C, H, W = x.shape
     if B == 0 or H == 0 or W == 0:
         raise InputError(f"x: expected a non-empty batch of maps, got shape {tuple(x.shape)}")
+    if not training and constant_regions:
+        return _bev_backbone_eval(x, layers, momentum, eps)
     # the first layer's input: NCHW zero-padded per channel, (Ci, B (H + 2) Wp + 2)
     src = np.zeros((C, _padded_rows(B, H, W)), dt)
     src[:, :B * (H + 2) * (W + 2)].reshape(C, B, H + 2, W + 2)[:, :, 1:H + 1, 1:W + 1] = x.transpose(1, 0, 2, 3)
@@ -1250,12 +1290,9 @@ def bev_backbone(x: np.ndarray, layers, *, training: bool, momentum: float, eps:
     for bi, blk in enumerate(blocks):
         lcs = []
         for li, layer in enumerate(blk):
-            co = _check_bev_layer(f"blocks[{bi}][{li}]", layer, dt)
+            co = _check_block_layer(bi, li, layer, src.shape[0 if chw else 1], dt)
             wgt, stride, g, b, rm, rv = layer
             ci = wgt.shape[1]
-            if wgt.shape[2:] != (3, 3) or stride < 1 or (chw and src.shape[0] != ci) or (not chw and src.shape[1] != ci):
-                raise InputError(f"blocks[{bi}][{li}].weight: expected (Co, {src.shape[0 if chw else 1]}, 3, 3), "
-                                 f"got {tuple(wgt.shape)}")
             if stride == 1 and chw:
                 # the first layer: 9 tap GEMMs straight from the zero-padded NCHW input (no channels-last copy)
                 wt = np.ascontiguousarray(wgt.transpose(2, 3, 1, 0)).reshape(9, ci, co)
@@ -1284,24 +1321,14 @@ def bev_backbone(x: np.ndarray, layers, *, training: bool, momentum: float, eps:
                                           training, momentum, eps, B * ho * wo)
             dst = _padded_buffer(B, ho, wo, co, dt)
             pg = _padded_geo(B, ho, wo)
-            _bev_bn_relu_forward(dst, y, mean, invstd, g, b, B, ho, wo, geo.sb, geo.sy, geo.base, pg.sb, pg.sy, pg.base)
+            _bev_bn_relu_rows(dst, y, _geo_rows(geo), mean, invstd, g, b, ho, wo, pg.sb, pg.sy, pg.base)
             lcs.append(_BEVLayerCache("taps" if chw else "im2row", src, chw, wt, y, geo, dst, mean, invstd, g,
                                       (h, w), stride, 0))
             src, chw, h, w = dst, False, ho, wo
         bcaches.append(lcs)
         ups.append((src, h, w))
     # deblocks: one GEMM each, the epilogue writes its slice of the NCHW concatenation
-    outs = []
-    for di, layer in enumerate(deblocks):
-        _check_bev_layer(f"deblocks[{di}]", layer, dt)
-        wgt, s, g, b, rm, rv = layer
-        src, h, w = ups[di]
-        ci, co = wgt.shape[:2]
-        if wgt.shape[2:] != (s, s) or ci != src.shape[1]:
-            raise InputError(f"deblocks[{di}].weight: expected ({src.shape[1]}, Co, {s}, {s}), got {tuple(wgt.shape)}")
-        outs.append((co, s * h, s * w))
-    if len({o[1:] for o in outs}) != 1:
-        raise InputError(f"x: the deblock outputs have different sizes {[o[1:] for o in outs]} (torch.cat fails too)")
+    outs = _check_deblocks(deblocks, [(u[0].shape[1], u[1], u[2]) for u in ups], dt)
     out = np.empty((B, sum(o[0] for o in outs), outs[0][1], outs[0][2]), dt)
     c0 = 0
     for di, layer in enumerate(deblocks):
@@ -1313,10 +1340,149 @@ def bev_backbone(x: np.ndarray, layers, *, training: bool, momentum: float, eps:
         pg = _padded_geo(B, h, w)
         args = (y, B, h, w, s, pg.sb, pg.sy, pg.base)
         mean, invstd = _bn_statistics(_bev_up_stats, args, co, dt, g, rm, rv, training, momentum, eps, B * h * w * s * s)
-        _bev_up_forward(out, c0, y, mean, invstd, g, b, B, h, w, s, pg.sb, pg.sy, pg.base)
+        _bev_up_rows(out, c0, y, _geo_rows(pg), mean, invstd, g, b, h, w, s)
         dcaches.append(_BEVLayerCache("up", src, False, wt, y, pg, None, mean, invstd, g, (h, w), s, c0))
         c0 += co
     return out, BEVCache(bcaches, dcaches, out, x.shape, bool(training))
+
+
+# ---- eval mode: one row per constant region -------------------------------------------------------
+# In eval mode BatchNorm uses stored statistics, so every pixel is independent: a pixel whose whole 3 x 3
+# input patch holds one constant vector c (zero padding counting when c = 0) gets the same output as any
+# other such pixel. A LiDAR BEV map is mostly empty (KITTI 000000: 96 % of the `paper` map's pixels are
+# zero), so each layer computes its non-constant pixels plus one representative constant pixel, in one
+# GEMM, and writes the representative's row to the whole constant region. The constant region shrinks by
+# one pixel per 3 x 3 layer (and maps through the strides); the deblocks (kernel = stride) keep it.
+# The computed rows are the full path's rows (the same patches, one GEMM per tile), so the values equal
+# the full path's within the GEMM's rounding (the first layer sums its 9 Ci products in one GEMM where
+# the full path sums taps: a different order). The backward recomputes the full path (BEVCache.recompute).
+
+
+@njit
+def _bev_nonzero(nz, x):
+    # nz: (B, H, W) bool zeroed; x: (B, C, H, W): nz[b, i, j] = any x[b, :, i, j] != 0 (NaN counts)
+    B, C, H, W = x.shape
+    for b in range(B):
+        for c in range(C):
+            for i in range(H):
+                for j in range(W):
+                    if x[b, c, i, j] != 0:
+                        nz[b, i, j] = True
+
+
+@njit
+def _bev_constant_out(m_out, m_in, pad_const, s):
+    # m_out: (B, Ho, Wo) bool; m_in: (B, H, W) bool, the input pixels equal to the constant vector.
+    # Output (b, oy, ox) reads input (s oy - 1 + ky, s ox - 1 + kx), ky, kx < 3 (padding 1): constant when
+    # every read is a constant pixel, or padding while the constant is zero (pad_const)
+    B, H, W = m_in.shape
+    Ho, Wo = m_out.shape[1], m_out.shape[2]
+    for b in range(B):
+        for oy in range(Ho):
+            for ox in range(Wo):
+                ok = True
+                for ky in range(3):
+                    iy = s * oy - 1 + ky
+                    for kx in range(3):
+                        ix = s * ox - 1 + kx
+                        if 0 <= iy < H and 0 <= ix < W:
+                            ok = ok and m_in[b, iy, ix]
+                        else:
+                            ok = ok and pad_const
+                m_out[b, oy, ox] = ok
+
+
+@njit
+def _bev_im2row_at(rows, table, index, base, offs):
+    # rows: (n, 9 Ci); table: (T, Ci); base: (n,) padded position of each patch's top-left; offs: (9,).
+    # rows[i, k Ci:(k + 1) Ci] = table[index[base[i] + offs[k]]], or table[base[i] + offs[k]] when index is
+    # empty (table is the padded buffer itself)
+    ci = table.shape[1]
+    direct = index.shape[0] == 0
+    for i in range(rows.shape[0]):
+        for k in range(offs.shape[0]):
+            p = base[i] + offs[k]
+            r = p if direct else index[p]
+            for c in range(ci):
+                rows[i, k * ci + c] = table[r, c]
+
+
+def _constant_rows(m):
+    """(computed pixels: the non-constant ones in raster order, then the first constant pixel as the
+    representative; rowof: each pixel's row among them; whether there is a representative) of a (B, H, W)
+    constant mask."""
+    flat = m.ravel()
+    act = np.flatnonzero(~flat)
+    rowof = np.empty(flat.size, np.int64)
+    rowof[act] = np.arange(act.size)
+    has_rep = act.size < flat.size
+    if has_rep:
+        rowof[flat] = act.size
+        act = np.append(act, np.argmax(flat))
+    return act, rowof, has_rep
+
+
+def _bev_backbone_eval(x, layers, momentum, eps):
+    """bev_backbone in eval mode over the non-constant pixels (the comment above); the same arguments."""
+    dt = x.dtype
+    blocks, deblocks = layers
+    B, C, H, W = x.shape
+    # the first layer's input: the non-zero pixels as a table (plus a zero row), indexed on the padded grid
+    nz = np.zeros((B, H, W), bool)
+    _bev_nonzero(nz, x)
+    bi_, ii, jj = np.nonzero(nz)
+    table = np.zeros((bi_.size + 1, C), dt)
+    table[:bi_.size] = x[bi_, :, ii, jj]
+    index = np.full(_padded_rows(B, H, W), bi_.size, np.int64)
+    index[_geo_rows(_padded_geo(B, H, W), (bi_ * H + ii) * W + jj)] = np.arange(bi_.size)
+    m, pad_const = ~nz, True
+    ci, h, w = C, H, W
+    counts, ups = [], []
+    for bi, blk in enumerate(blocks):
+        for li, layer in enumerate(blk):
+            co = _check_block_layer(bi, li, layer, ci, dt)
+            wgt, stride, g, b, rm, rv = layer
+            ho, wo = (h + 2 - 3) // stride + 1, (w + 2 - 3) // stride + 1
+            m_out = np.empty((B, ho, wo), bool)
+            _bev_constant_out(m_out, m, pad_const, stride)
+            act, rowof, has_rep = _constant_rows(m_out)
+            # padded position of each computed pixel's patch top-left, input pixel (s oy - 1, s ox - 1)
+            base = (act // (ho * wo)) * ((h + 2) * (w + 2)) + stride * ((act // wo) % ho) * (w + 2) + stride * (act % wo)
+            offs = np.asarray(_taps(3, w + 2), np.int64)
+            wt = np.ascontiguousarray(wgt.transpose(2, 3, 1, 0)).reshape(9 * ci, co)
+            y = np.empty((act.size, co), dt)
+            step = max(1, BEV_IM2ROW_ELEMENTS // (9 * ci))
+            rows = _scratch("bev_rows", min(step, act.size) * 9 * ci, dt)
+            for r0 in range(0, act.size, step):
+                r1 = min(act.size, r0 + step)
+                r = rows[:(r1 - r0) * 9 * ci].reshape(r1 - r0, 9 * ci)
+                _bev_im2row_at(r, table, index, base[r0:r1], offs)
+                # forward: y[q] = patch(q) @ wt, patches in (ky, kx, ci) order
+                np.matmul(r, wt, out=y[r0:r1])
+            mean, invstd = _bn_statistics(None, (), co, dt, g, rm, rv, False, momentum, eps, 0)
+            dst = _padded_buffer(B, ho, wo, co, dt)
+            opg = _padded_geo(B, ho, wo)
+            _bev_bn_relu_rows(dst, y, rowof, mean, invstd, g, b, ho, wo, opg.sb, opg.sy, opg.base)
+            counts.append((int(act.size), B * ho * wo))
+            m = m_out
+            # the constant is zero when its representative's output is: then padding counts as constant too
+            pad_const = has_rep and not np.any(dst[_geo_rows(opg, act[-1:])])
+            table, index, ci, h, w = dst, np.empty(0, np.int64), co, ho, wo
+        ups.append((table, m, h, w))
+    outs = _check_deblocks(deblocks, [(u[0].shape[1], u[2], u[3]) for u in ups], dt)
+    out = np.empty((B, sum(o[0] for o in outs), outs[0][1], outs[0][2]), dt)
+    c0 = 0
+    for (wgt, s, g, b, rm, rv), (src, m, h, w) in zip(deblocks, ups):
+        ci, co = wgt.shape[:2]
+        act, rowof, _ = _constant_rows(m)
+        pos = _geo_rows(_padded_geo(B, h, w), act)
+        wt = np.ascontiguousarray(wgt.transpose(2, 3, 1, 0)).reshape(s * s * co, ci)  # row (ky*s + kx)*Co + c
+        y = wt @ src[pos].T  # (s*s*Co, n) channels first for the NCHW epilogue
+        mean, invstd = _bn_statistics(None, (), co, dt, g, rm, rv, False, momentum, eps, 0)
+        _bev_up_rows(out, c0, y, rowof, mean, invstd, g, b, h, w, s)
+        counts.append((int(act.size), B * h * w))
+        c0 += co
+    return out, BEVCache([], [], out, x.shape, False, recompute=(x, layers, momentum, eps), rows=counts)
 
 
 def bev_backbone_backward(dout: np.ndarray, cache: BEVCache):
@@ -1325,6 +1491,12 @@ def bev_backbone_backward(dout: np.ndarray, cache: BEVCache):
     out = cache.out
     dt = out.dtype
     dout = np.ascontiguousarray(check_float("dout", dout, shape=out.shape, dtype=dt))
+    if cache.recompute is not None:
+        # the eval path keeps one row per constant region: redo the forward over every pixel for the caches the
+        # backward reads (the same values within rounding; the layers as they are now)
+        x, layers, momentum, eps = cache.recompute
+        _, cache = bev_backbone(x, layers, training=False, momentum=momentum, eps=eps, constant_regions=False)
+        out = cache.out
     training = cache.training
     B = out.shape[0]
     # deblocks: d of each block's last activation (padded buffers)
