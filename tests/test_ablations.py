@@ -252,7 +252,8 @@ def test_run_variant_skips_finished_and_resumes_half_done(tmp_path, monkeypatch)
             os.makedirs(out, exist_ok=True)
         else:
             with open(out, "w") as f:
-                json.dump({"Car_3d/moderate_R40": 40.0, "Pedestrian_3d/moderate_R40": 10.0}, f)
+                json.dump({"Car_3d/moderate_R40": 40.0, "Pedestrian_3d/moderate_R40": 10.0,
+                           "Car_3d_loose/moderate_R40": 70.0, "Cyclist_3d_loose/moderate_R40": 5.5}, f)
         return 1.5
 
     monkeypatch.setattr(RA, "run_command", fake)
@@ -270,6 +271,7 @@ def test_run_variant_skips_finished_and_resumes_half_done(tmp_path, monkeypatch)
     assert state["train_s"] == 3.0 and state["train_sessions"] == 2
     rec = RA.collect("a_raw_only", a)
     assert rec["ap"] == {"Car": 40.0, "Pedestrian": 10.0, "Cyclist": 0.0} and rec["mAP"] == pytest.approx(16.67)
+    assert rec["ap_loose"] == {"Car": 70.0, "Pedestrian": 0.0, "Cyclist": 5.5}  # KITTI's loose overlaps
     assert rec["steps"] == 8 and rec["s_per_step"] == pytest.approx(3.0 / 8, abs=1e-3)
     assert RA.collect("b_resvc", a) is None  # never ran
 
@@ -280,7 +282,8 @@ def _fake_row(name, ap, **sw):
     w.update(sw)
     return {"name": name, "label": RA.VARIANTS[name]["label"], "paper": RA.VARIANTS[name]["paper"],
             "config": f"cmfiou_ref/configs/ablations/{name}.yaml", "switches": w, "params": 123456,
-            "ap": dict(zip(RA.CLASSES, ap)), "mAP": round(float(np.mean(ap)), 2), "steps": 40, "train_s": 812.0,
+            "ap": dict(zip(RA.CLASSES, ap)), "mAP": round(float(np.mean(ap)), 2),
+            "ap_loose": dict(zip(RA.CLASSES, [min(100.0, 2 * v) for v in ap])), "steps": 40, "train_s": 812.0,
             "s_per_step": 20.3, "detect_s_per_frame": 1.25, "eval": f"{name}/test/eval.json"}
 
 
@@ -306,8 +309,8 @@ def test_report_writer_on_fake_results(tmp_path):
     line_a = next(ln for ln in md.splitlines() if "`a_raw_only`" in ln)
     cells = [c.strip() for c in line_a.strip("|").split("|")]
     assert cells[1:9] == ["", "-", "✓", "", "", "", "", ""]  # S2D, ResVC (no pseudo path), RV .. balanced score
-    assert cells[9:13] == ["12.50", "3.00", "0.00", "5.17"] and cells[13:] == ["123 k", "40", "13.5 min", "20.30",
-                                                                               "1.25"]
+    assert cells[9:13] == ["12.50", "3.00", "0.00", "5.17"] and cells[13:16] == ["25.00", "6.00", "0.00"]
+    assert cells[16:] == ["123 k", "40", "13.5 min", "20.30", "1.25"]
     assert "| CIoU |" in next(ln for ln in md.splitlines() if "`e_iou_ciou`" in ln)
     assert "16 held-out synthetic test scenes" in md and "64 synthetic scenes" in md
     img = cv2.imread(paths[2])

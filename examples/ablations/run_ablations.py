@@ -60,6 +60,10 @@ CLASSES = ("Car", "Pedestrian", "Cyclist")
 # AP_KEYS: KITTI 3D AP R40 at the moderate level, standard overlaps (Car 0.7, Pedestrian / Cyclist 0.5), the
 # paper's metric, as the bundled model's card reports it
 METRIC = "KITTI 3D AP R40, moderate, standard overlaps (Car 0.7, Pedestrian 0.5, Cyclist 0.5), percent"
+# beside it, the same AP at KITTI's loose overlaps (Car 0.5, Pedestrian / Cyclist 0.25): at this scale the standard
+# overlaps are near 0 for every variant long before the loose ones are (the variants' boxes are found, not yet tight)
+LOOSE_KEYS = {c: k.replace("_3d/", "_3d_loose/") for c, k in AP_KEYS.items()}
+METRIC_LOOSE = "the same at KITTI's loose overlaps (Car 0.5, Pedestrian 0.25, Cyclist 0.25)"
 
 # name -> (label, the paper rows it stands for); the config is cmfiou_ref/configs/ablations/<name>.yaml
 VARIANTS: Dict[str, Dict[str, Any]] = {
@@ -285,7 +289,9 @@ def collect(name: str, a) -> Optional[Dict[str, Any]]:
     ap = {c: float(result.get(AP_KEYS[c], 0.0)) for c in CLASSES}
     steps = count_steps(os.path.join(vdir, "train"))
     train_s = state.get("train_s")
+    loose = {c: round(float(result.get(LOOSE_KEYS[c], 0.0)), 2) for c in CLASSES}
     rec.update({"ap": {c: round(v, 2) for c, v in ap.items()}, "mAP": round(float(np.mean(list(ap.values()))), 2),
+                "ap_loose": loose,
                 "steps": steps, "train_s": None if train_s is None else round(float(train_s), 1),
                 "s_per_step": None if not train_s or not steps else round(float(train_s) / steps, 3),
                 "detect_s_per_frame": None if not state.get("detect_s") else
@@ -318,12 +324,13 @@ def table_markdown(rows: Sequence[Mapping[str, Any]], settings: Mapping[str, Any
     in `rows` (shown_tables; rows without results are left out), a row per variant."""
     s = settings
     lines = ["# CMF-IoU ablations at small scale (tiny config, synthetic scenes)", "",
-             f"Metric: {METRIC}, on {s['test_frames']} held-out synthetic test scenes (stream {s['test_seed']}).",
+             f"Metric: {METRIC}, on {s['test_frames']} held-out synthetic test scenes (stream {s['test_seed']}); "
+             f"columns `0.5` / `0.25`: {METRIC_LOOSE}.",
              f"Training: {s['frames']} synthetic scenes (stream {s['seed']}), {s['epochs']} epoch(s), batch size "
              f"{s['batch_size']}, the same for every variant. Regenerate: `{s['command']}` "
              "(examples/ablations/README.md).", ""]
     head = ["variant", "S2D", "ResVC", "RV", "PV", "RP", "PP", "IoU branch", "balanced score", "Car", "Ped.", "Cyc.",
-            "mAP", "params", "steps", "train time", "s / step", "test s / frame"]
+            "mAP", "Car 0.5", "Ped. 0.25", "Cyc. 0.25", "params", "steps", "train time", "s / step", "test s / frame"]
     for t, present in shown_tables(rows):
         paper = (f"Paper: Table `{t['paper']}`." if t["key"] != "other" else
                  "Paper rows: " + "; ".join(f"`{r['name']}`: {', '.join(r['paper'])}" for r in present) + ".")
@@ -334,7 +341,8 @@ def table_markdown(rows: Sequence[Mapping[str, Any]], settings: Mapping[str, Any
                      _mark(w["RV"]), _mark(w["PV"]), _mark(w["RP"]), _mark(w["PP"]),
                      (w["iou_target"] or "").upper().replace("IOU", "IoU") if w["IoU"] else "",
                      _mark(w["balanced_score"])]
-            cells += [f"{r['ap'][c]:.2f}" for c in CLASSES] + [f"{r['mAP']:.2f}", f"{r['params'] / 1e3:.0f} k"]
+            cells += [f"{r['ap'][c]:.2f}" for c in CLASSES] + [f"{r['mAP']:.2f}"]
+            cells += [_fmt_num(r.get("ap_loose", {}).get(c)) for c in CLASSES] + [f"{r['params'] / 1e3:.0f} k"]
             cells += [str(r["steps"]), _fmt_time(r["train_s"]), _fmt_num(r["s_per_step"]),
                       _fmt_num(r["detect_s_per_frame"])]
             lines.append("| " + " | ".join(cells) + " |")
@@ -432,7 +440,8 @@ def write_report(rows: Sequence[Mapping[str, Any]], settings: Mapping[str, Any],
     """Write out_dir/ablations.json, .md, .png from the variant records; returns the three paths."""
     os.makedirs(out_dir, exist_ok=True)
     rows = list(rows)
-    doc = {"format": FORMAT, "format_version": 1, "metric": METRIC, "ap_keys": AP_KEYS, "settings": dict(settings),
+    doc = {"format": FORMAT, "format_version": 1, "metric": METRIC, "ap_keys": AP_KEYS, "metric_loose": METRIC_LOOSE,
+           "ap_loose_keys": LOOSE_KEYS, "settings": dict(settings),
            "machine": machine(), "tables": TABLES, "variants": rows, "failures": dict(failures or {})}
     paths = [os.path.join(out_dir, f"ablations.{ext}") for ext in ("json", "md", "png")]
     _write_json(paths[0], doc)
