@@ -22,7 +22,9 @@ output rows. Gather and scatter are serial numba kernels (memory-bound; parallel
 calls cost more than they saved on the shared 2-core machine). OpenBLAS splits a GEMM over its output
 rows / columns only, never over the reduction, so every output element receives its terms in the fixed
 order t = 0, 1, ..., K - 1, each term one dot product over ci, and results do not depend on
-NUMBA_NUM_THREADS or the BLAS thread count. The "subm" centre offset is the identity pairing, so its
+NUMBA_NUM_THREADS. OpenBLAS's own thread count can still change them within the dot-product bound (the
+kernel a thread runs on its share of the output may sum in another order: `detect`'s KITTI files differ in
+the last printed digit between OPENBLAS_NUM_THREADS=1 and 2, measured). The "subm" centre offset is the identity pairing, so its
 GEMM reads the input itself and accumulates straight into the output (beta = 1: the same two roundings
 as a product block added afterwards while Ci is within one OpenBLAS reduction block). A reduction
 axis shorter than 16 (e.g. the 4 raw voxel channels of conv_input) runs one fused
