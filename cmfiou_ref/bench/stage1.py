@@ -14,7 +14,9 @@ Records (medians over --repeat):
     - one row per stage (vfe, backbone_3d, map_to_bev_module, backbone_2d, dense_head), each timed on the
       stage's own inputs through `det.forward(from_stage=, to_stage=)` (finite scans at the stage's
       boundaries, as in the whole forward); the twin's counterpart as the reference where it has one (dense_head: its 1x1
-      convs + decoding + anchor mask, ours also runs the proposal layer);
+      convs + decoding + anchor mask, ours also runs the proposal layer); the backbone_2d row's `extra` also
+      times the same layers over every pixel (`every_pixel_median_s`: the eval path computes each constant
+      region once, ops.dense._bev_backbone_eval) and lists the rows each layer computed;
     - "backward": one training step's backward of ours (no reference: the twin's autograd CPU backward
       through spconv is not like for like).
 spconv runs at torch 1 thread (its only correct CPU setting); the twin's dense torch layers run at the
@@ -237,6 +239,23 @@ def twin_stage_fns(cfg, det, batch, out):
     return tw, ref_name
 
 
+def _bev_extra(stage, out, repeat) -> dict:
+    """What the BEV backbone's eval path saves: the same layers over every pixel (ops.dense.bev_backbone with
+    constant_regions=False, the path training takes) and the rows each layer computed."""
+    from ..models.backbone2d import BN_EPS, BN_MOMENTUM
+    from ..ops import dense as D
+
+    x = out["spatial_features"]
+
+    def run(cr):
+        return D.bev_backbone(x, stage._fast_layers(), training=False, momentum=BN_MOMENTUM, eps=BN_EPS,
+                              constant_regions=cr)
+
+    _, cache = run(True)
+    return {"every_pixel_median_s": _median(lambda: run(False), repeat)["median_s"],
+            "rows_computed": [f"{r}/{n}" for r, n in cache.rows]}
+
+
 @bench("stage1")
 def bench_stage1(ctx):
     from ..models import build_detector, load_config
@@ -271,7 +290,8 @@ def bench_stage1(ctx):
     for stage in det.module_list:
         # through the detector (as in the forward: finite scans at the stage's boundaries), on its own inputs
         t = _median(lambda s=stage.name: det.forward(out, False, from_stage=s, to_stage=s), repeat, warmup=False)
-        stage_rows.append(record("stage1", f"{name} {stage.name}", size, t, ctx, reference=ref(stage.name)))
+        stage_rows.append(record("stage1", f"{name} {stage.name}", size, t, ctx, reference=ref(stage.name),
+                                 extra=_bev_extra(stage, out, repeat) if stage.name == "backbone_2d" else None))
     records.append(record("stage1", f"{name} forward", size, t_fwd, ctx, reference=ref("forward"), extra=extra))
     records.extend(stage_rows)
     extra["stage_share"] = {r["case"].split()[-1]: round(r["median_s"] / t_fwd["median_s"], 3) for r in stage_rows}
