@@ -153,6 +153,22 @@ def test_fast_path_equals_reference_and_running_stats():
     assert not np.all(s1["backbone_2d.blocks.0.2.running_mean"] == 0)  # updated in training
 
 
+def test_eval_constant_regions_switch():
+    # eval mode computes each constant region once (ops.dense._bev_backbone_eval); the stage's switch runs
+    # every pixel instead (what the bench compares against): the same values within rounding
+    rng = np.random.default_rng(5)
+    x = np.zeros((1, 3, 8, 6))
+    x[0, :, 2:4, 1:3] = rng.standard_normal((3, 2, 2))
+    _, bb = _backbone(seed=6)
+    out, c = bb.forward({"spatial_features": x}, training=False)
+    computed = [r for r, _ in c.fast.rows]
+    assert computed[0] < 8 * 6  # the empty part of the map: computed once
+    bb.constant_regions = False
+    full, cf = bb.forward({"spatial_features": x}, training=False)
+    assert cf.fast.rows is None  # the every-pixel path
+    np.testing.assert_allclose(out["spatial_features_2d"], full["spatial_features_2d"], rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.parametrize("training", [True, False])
 def test_bit_identical_1_and_2_threads(training):
     rng = np.random.default_rng(5)

@@ -239,21 +239,17 @@ def twin_stage_fns(cfg, det, batch, out):
     return tw, ref_name
 
 
-def _bev_extra(stage, out, repeat) -> dict:
-    """What the BEV backbone's eval path saves: the same layers over every pixel (ops.dense.bev_backbone with
-    constant_regions=False, the path training takes) and the rows each layer computed."""
-    from ..models.backbone2d import BN_EPS, BN_MOMENTUM
-    from ..ops import dense as D
-
-    x = out["spatial_features"]
-
-    def run(cr):
-        return D.bev_backbone(x, stage._fast_layers(), training=False, momentum=BN_MOMENTUM, eps=BN_EPS,
-                              constant_regions=cr)
-
-    _, cache = run(True)
-    return {"every_pixel_median_s": _median(lambda: run(False), repeat)["median_s"],
-            "rows_computed": [f"{r}/{n}" for r, n in cache.rows]}
+def _bev_extra(det, stage, out, repeat) -> dict:
+    """What the BEV backbone's eval path saves: the same stage over every pixel (stage.constant_regions off,
+    the path training takes), timed as the row is, and the rows each layer computed."""
+    run = lambda: det.forward(out, False, from_stage=stage.name, to_stage=stage.name)  # noqa: E731
+    rows = run()[1][0].cache.fast.rows
+    stage.constant_regions = False
+    try:
+        t = _median(run, repeat)
+    finally:
+        stage.constant_regions = True
+    return {"every_pixel_median_s": t["median_s"], "rows_computed": [f"{r}/{n}" for r, n in rows]}
 
 
 @bench("stage1")
@@ -291,7 +287,7 @@ def bench_stage1(ctx):
         # through the detector (as in the forward: finite scans at the stage's boundaries), on its own inputs
         t = _median(lambda s=stage.name: det.forward(out, False, from_stage=s, to_stage=s), repeat, warmup=False)
         stage_rows.append(record("stage1", f"{name} {stage.name}", size, t, ctx, reference=ref(stage.name),
-                                 extra=_bev_extra(stage, out, repeat) if stage.name == "backbone_2d" else None))
+                                 extra=_bev_extra(det, stage, out, repeat) if stage.name == "backbone_2d" else None))
     records.append(record("stage1", f"{name} forward", size, t_fwd, ctx, reference=ref("forward"), extra=extra))
     records.extend(stage_rows)
     extra["stage_share"] = {r["case"].split()[-1]: round(r["median_s"] / t_fwd["median_s"], 3) for r in stage_rows}

@@ -92,6 +92,7 @@ class BaseBEVBackbone(Stage):
         self.scope = scope
         self.params = scope.params
         self.fast = bool(fast)
+        self.constant_regions = True  # eval mode: ops.dense.bev_backbone's constant regions (False: every pixel)
         c_in = model_info.get("num_bev_features")
         if not isinstance(c_in, (int, np.integer)) or c_in < 1:
             raise InputError(f"model_info['num_bev_features']: expected a positive int, got {c_in!r}")
@@ -190,7 +191,7 @@ class BaseBEVBackbone(Stage):
             raise InputError(f"training: expected a bool, got {training!r}")
         if self._fast_ok(x):
             out, fc = D.bev_backbone(x, self._fast_layers(), training=bool(training), momentum=BN_MOMENTUM,
-                                     eps=BN_EPS)
+                                     eps=BN_EPS, constant_regions=self.constant_regions)
             self._count_batch(training)
             return {"spatial_features_2d": out}, BackboneCache(x.shape, [], [], None, fc)
         ups, bcs, dcs = [], [], []

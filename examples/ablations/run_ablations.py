@@ -286,12 +286,11 @@ def collect(name: str, a) -> Optional[Dict[str, Any]]:
     if result is None or "test" not in state:
         return None
     rec = describe(name)
-    ap = {c: float(result.get(AP_KEYS[c], 0.0)) for c in CLASSES}
+    ap, loose = ({c: float(result.get(keys[c], 0.0)) for c in CLASSES} for keys in (AP_KEYS, LOOSE_KEYS))
     steps = count_steps(os.path.join(vdir, "train"))
     train_s = state.get("train_s")
-    loose = {c: round(float(result.get(LOOSE_KEYS[c], 0.0)), 2) for c in CLASSES}
     rec.update({"ap": {c: round(v, 2) for c, v in ap.items()}, "mAP": round(float(np.mean(list(ap.values()))), 2),
-                "ap_loose": loose,
+                "ap_loose": {c: round(v, 2) for c, v in loose.items()},
                 "steps": steps, "train_s": None if train_s is None else round(float(train_s), 1),
                 "s_per_step": None if not train_s or not steps else round(float(train_s) / steps, 3),
                 "detect_s_per_frame": None if not state.get("detect_s") else
