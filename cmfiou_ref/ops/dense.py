@@ -53,6 +53,7 @@ Edge rules:
 
 from __future__ import annotations
 
+import functools
 import threading
 from typing import List, NamedTuple, Optional, Sequence
 
@@ -944,8 +945,18 @@ def _padded_rows(B, H, W):
 
 def _geo_rows(g, p=None):
     """The rows of the flat pixel indices p (b H W + i W + j; default every pixel) in the layout g."""
-    p = np.arange(g.B * g.H * g.W) if p is None else p
+    if p is None:
+        return _all_geo_rows(g)
     return g.base + (p // (g.H * g.W)) * g.sb + ((p // g.W) % g.H) * g.sy + p % g.W
+
+
+@functools.lru_cache(maxsize=64)
+def _all_geo_rows(g):
+    # every pixel's row, once per layout (a training step's full-path epilogues reuse the same few layouts;
+    # computing them took ~0.9 ms a layer of the `paper` map); read-only, shared
+    rows = _geo_rows(g, np.arange(g.B * g.H * g.W))
+    rows.flags.writeable = False
+    return rows
 
 
 def _padded_buffer(B, H, W, C, dt):
