@@ -274,6 +274,39 @@ def test_run_variant_skips_finished_and_resumes_half_done(tmp_path, monkeypatch)
     assert rec["ap_loose"] == {"Car": 70.0, "Pedestrian": 0.0, "Cyclist": 5.5}  # KITTI's loose overlaps
     assert rec["steps"] == 8 and rec["s_per_step"] == pytest.approx(3.0 / 8, abs=1e-3)
     assert RA.collect("b_resvc", a) is None  # never ran
+    # the report takes an evaluation only for the test set and the weights asked for
+    assert RA.collect("a_raw_only", _args(tmp_path, test_frames=3)) is None
+    assert RA.collect("a_raw_only", _args(tmp_path, score_thresh=0.0)) is None
+    with open(os.path.join(a.runs, "a_raw_only", "train", "model_epoch_2.npz"), "wb") as f:
+        f.write(b"precise-BN weights")  # now the variant's final weights: not the ones evaluated
+    assert RA.collect("a_raw_only", a) is None
+    calls.clear()
+    RA.run_variant("a_raw_only", a)  # training is done: only the test detections are redone
+    assert [c[0] for c in calls] == ["detect", "eval"]
+    assert calls[0][calls[0].index("--ckpt") + 1].endswith("model_epoch_2.npz")
+    assert RA.collect("a_raw_only", a)["ap"]["Car"] == 40.0
+
+
+def test_finished_run_with_other_settings_is_refused(tmp_path, monkeypatch):
+    def fake(name, args, log_path):
+        raise AssertionError(f"nothing may run: {args}")
+
+    monkeypatch.setattr(RA, "run_command", fake)
+    a = _args(tmp_path)
+    run_dir = os.path.join(a.runs, "a_raw_only", "train")
+    os.makedirs(run_dir)
+    open(os.path.join(run_dir, "checkpoint_epoch_2.npz"), "wb").close()  # finished ...
+    settings = {"synthetic": 4, "val": 0, "epochs": 2, "batch_size": 1, "seed": 5, "max_points": None,
+                "max_points_mm": None, "dtype": "float32", "stage": None}
+    with open(os.path.join(run_dir, "run.json"), "w") as f:
+        json.dump({"settings": dict(settings, synthetic=600)}, f)  # ... but on 600 scenes, not 4
+    with pytest.raises(RuntimeError, match=r"other settings: synthetic 600 \(asked 4\)"):
+        RA.run_variant("a_raw_only", a)
+    with open(os.path.join(run_dir, "run.json"), "w") as f:
+        json.dump({"settings": settings}, f)
+    RA.check_train_settings(run_dir, a)  # the same settings: accepted
+    with pytest.raises(RuntimeError, match=r"seed 5 \(asked 6\)"):
+        RA.check_train_settings(run_dir, _args(tmp_path, seed=6))
 
 
 def _fake_row(name, ap, **sw):

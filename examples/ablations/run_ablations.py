@@ -12,18 +12,20 @@ switches; the header comment of each names its row of the paper's tables):
                                --out RUNS/V/train            (cmfiou_ref.train.loop; the same N training
                scenes, stream S, for every variant). Resumable: a variant whose checkpoint_epoch_E.npz (and,
                with --val, eval_epoch_E.json) exists is skipped; one with a run.json is continued with
-               --resume (the loop's exact resume); a run made with other settings refuses to resume (use
-               another --runs folder).
+               --resume (the loop's exact resume); a run made with other settings is refused, finished or
+               not (use another --runs folder).
     2. detect  cmfiou-ref detect --synthetic M --seed S + TEST_STREAM_OFFSET --cfg V.yaml
                                --ckpt RUNS/V/train/model_epoch_E.npz --out RUNS/V/test --force
                (held-out test scenes: a stream no variant trained or validated on), skipped when RUNS/V/
-               state.json says it ran on this very checkpoint (sha256) and RUNS/V/test/eval.json exists.
+               state.json says it ran on this very checkpoint (sha256) with the same --test-frames, --seed
+               and --score-thresh, and RUNS/V/test/eval.json exists.
     3. eval    cmfiou-ref eval --gt-dir RUNS/V/test/label_2 --pred-dir RUNS/V/test/data
                                --split RUNS/V/test/frames.txt --out RUNS/V/test/eval.json
-Then, for the variants asked for that have an eval.json: --out/ablations.json (settings, machine, per
-variant: switches, parameters, AP, steps, times), ablations.md (one table per paper table, a row per
-variant: 3D AP R40 moderate Car (0.7) / Pedestrian (0.5) / Cyclist (0.5), their mean, the parameter count,
-training steps, training time and s / step, test s / frame) and ablations.png (grouped bars, one panel
+Then, for the variants asked for whose eval.json is of their final weights on these test settings:
+--out/ablations.json (settings, machine, per variant: switches, parameters, AP, steps, times),
+ablations.md (one table per paper table, a row per variant: 3D AP R40 moderate Car (0.7) / Pedestrian
+(0.5) / Cyclist (0.5), their mean, the parameter count, training steps, training time and s / step, test
+s / frame) and ablations.png (grouped bars, one panel
 per table). Every command line is printed before it runs. Each subprocess runs with
 OPENBLAS_NUM_THREADS / NUMBA_NUM_THREADS = 1 unless set; --jobs J runs J variants at a time.
 
@@ -214,6 +216,36 @@ def train_finished(run_dir: str, epochs: int, val: int) -> bool:
         val == 0 or os.path.isfile(os.path.join(run_dir, f"eval_epoch_{epochs}.json")))
 
 
+def train_settings(a) -> Dict[str, Any]:
+    """The `settings` of the train run.json (cmfiou_ref.train.loop) that this script's arguments fix."""
+    return {"synthetic": a.frames, "val": a.val, "epochs": a.epochs, "batch_size": a.batch_size, "seed": a.seed,
+            "max_points": a.max_points or None, "max_points_mm": a.max_points_mm or None}
+
+
+def check_train_settings(run_dir: str, a) -> None:
+    """RuntimeError when run_dir holds a training run (its run.json) made with other settings than a's:
+    a finished run is skipped on the strength of its last checkpoint, so it must be the run asked for."""
+    have = (_read_json(os.path.join(run_dir, "run.json")) or {}).get("settings")
+    if not isinstance(have, dict):
+        return  # no run yet (train writes run.json first), or not one of train's
+    diff = [f"{k} {have.get(k)!r} (asked {v!r})" for k, v in train_settings(a).items() if have.get(k) != v]
+    if diff:
+        raise RuntimeError(f"{run_dir} holds a training run made with other settings: {', '.join(diff)}; "
+                           "use another --runs")
+
+
+def final_checkpoint(run_dir: str, epochs: int) -> str:
+    """The last epoch's evaluated weights (precise-BN statistics, train --precise-bn), else its checkpoint."""
+    ckpt = os.path.join(run_dir, f"model_epoch_{epochs}.npz")
+    return ckpt if os.path.isfile(ckpt) else os.path.join(run_dir, f"checkpoint_epoch_{epochs}.npz")
+
+
+def test_key(a, ckpt: str) -> Dict[str, Any]:
+    """What a variant's test evaluation depends on (RUNS/V/state.json "test"): the weights and the test set."""
+    return {"ckpt_sha256": sha256_file(ckpt), "test_frames": a.test_frames, "test_seed": test_seed(a.seed),
+            "score_thresh": a.score_thresh}
+
+
 def count_steps(run_dir: str) -> int:
     try:
         with open(os.path.join(run_dir, "log.jsonl"), "rb") as f:
@@ -236,6 +268,7 @@ def run_variant(name: str, a) -> Dict[str, Any]:
     state_path, log_path = os.path.join(vdir, "state.json"), os.path.join(vdir, "commands.log")
     state = _read_json(state_path, {}) or {}
     cfg = config_path(name)
+    check_train_settings(run_dir, a)
     if train_finished(run_dir, a.epochs, a.val):
         say(f"[{name}] training finished earlier ({run_dir}): skipped")
     else:
@@ -254,14 +287,9 @@ def run_variant(name: str, a) -> Dict[str, Any]:
         _write_json(state_path, state)
         if not train_finished(run_dir, a.epochs, a.val):
             raise RuntimeError(f"training ended without {run_dir}/checkpoint_epoch_{a.epochs}.npz")
-    # the last epoch's evaluated weights (precise-BN statistics, train --precise-bn), else its checkpoint
-    ckpt = os.path.join(run_dir, f"model_epoch_{a.epochs}.npz")
-    if not os.path.isfile(ckpt):
-        ckpt = os.path.join(run_dir, f"checkpoint_epoch_{a.epochs}.npz")
-    sha = sha256_file(ckpt)
+    ckpt = final_checkpoint(run_dir, a.epochs)
     eval_json = os.path.join(test_dir, "eval.json")
-    want = {"ckpt_sha256": sha, "test_frames": a.test_frames, "test_seed": test_seed(a.seed),
-            "score_thresh": a.score_thresh}
+    want = test_key(a, ckpt)
     if state.get("test") == want and os.path.isfile(eval_json):
         say(f"[{name}] test detections of this checkpoint evaluated earlier ({eval_json}): skipped")
     else:
@@ -279,11 +307,25 @@ def run_variant(name: str, a) -> Dict[str, Any]:
 
 
 def collect(name: str, a) -> Optional[Dict[str, Any]]:
-    """The report record of a variant that has an evaluation in RUNS (None otherwise)."""
+    """The report record of a variant whose RUNS evaluation is of the run and test set asked for (None
+    otherwise: never evaluated, or evaluated on other weights, test scenes or score threshold, which
+    --report-only must not pass off as the settings it prints)."""
     vdir = os.path.join(a.runs, name)
+    run_dir = os.path.join(vdir, "train")
     state = _read_json(os.path.join(vdir, "state.json"), {}) or {}
     result = _read_json(os.path.join(vdir, "test", "eval.json"))
     if result is None or "test" not in state:
+        return None
+    try:
+        check_train_settings(run_dir, a)
+    except RuntimeError as e:
+        say(f"[{name}] not reported: {e}")
+        return None
+    ckpt = final_checkpoint(run_dir, a.epochs)
+    if not train_finished(run_dir, a.epochs, a.val) or state["test"] != test_key(a, ckpt):
+        say(f"[{name}] not reported: its evaluation is not of {ckpt} on these test settings "
+            f"({state['test'].get('test_frames')} scenes, stream {state['test'].get('test_seed')}, score threshold "
+            f"{state['test'].get('score_thresh')}); run without --report-only to redo it")
         return None
     rec = describe(name)
     ap, loose = ({c: float(result.get(keys[c], 0.0)) for c in CLASSES} for keys in (AP_KEYS, LOOSE_KEYS))
