@@ -20,6 +20,7 @@ from cmfiou_ref.checks import InputError
 from cmfiou_ref.models import build_detector, load_config, synthetic_batch
 from cmfiou_ref.models.config import CONFIG_DIR
 from cmfiou_ref.models.post_processing import post_processing
+from cmfiou_ref.train.checkpoint import save_checkpoint
 from cmfiou_ref.testing import gradcheck
 from cmfiou_ref.testing.params import randomise_bn
 
@@ -245,6 +246,8 @@ def test_run_variant_skips_finished_and_resumes_half_done(tmp_path, monkeypatch)
             open(os.path.join(out, "run.json"), "w").close()
             with open(os.path.join(out, "log.jsonl"), "w") as f:
                 f.write("{}\n" * 8)
+            # where a resume would continue: iteration 5 (as if killed after that checkpoint)
+            save_checkpoint(os.path.join(out, "checkpoint_latest.npz"), {"w": np.zeros(2, np.float32)}, iteration=5)
             n_trained[0] += 1
             with open(os.path.join(out, "checkpoint_epoch_2.npz"), "wb") as f:
                 f.write(b"weights %d" % n_trained[0])  # a new checkpoint: its test detections are redone
@@ -268,11 +271,12 @@ def test_run_variant_skips_finished_and_resumes_half_done(tmp_path, monkeypatch)
     RA.run_variant("a_raw_only", a)
     assert [c[0] for c in calls] == ["train", "detect", "eval"] and calls[0][-1] == "--resume"
     state = json.load(open(os.path.join(a.runs, "a_raw_only", "state.json")))
-    assert state["train_s"] == 3.0 and state["train_sessions"] == 2
+    # the first session ran 8 steps, the resumed one 3 (from the checkpoint's iteration 5 to 8)
+    assert state["train_s"] == 3.0 and state["train_sessions"] == 2 and state["timed_steps"] == 11
     rec = RA.collect("a_raw_only", a)
     assert rec["ap"] == {"Car": 40.0, "Pedestrian": 10.0, "Cyclist": 0.0} and rec["mAP"] == pytest.approx(16.67)
     assert rec["ap_loose"] == {"Car": 70.0, "Pedestrian": 0.0, "Cyclist": 5.5}  # KITTI's loose overlaps
-    assert rec["steps"] == 8 and rec["s_per_step"] == pytest.approx(3.0 / 8, abs=1e-3)
+    assert rec["steps"] == 8 and rec["s_per_step"] == pytest.approx(3.0 / 11, abs=1e-3)
     assert RA.collect("b_resvc", a) is None  # never ran
     # the report takes an evaluation only for the test set and the weights asked for
     assert RA.collect("a_raw_only", _args(tmp_path, test_frames=3)) is None
@@ -309,7 +313,7 @@ def test_finished_run_with_other_settings_is_refused(tmp_path, monkeypatch):
         RA.check_train_settings(run_dir, _args(tmp_path, seed=6))
 
 
-def _fake_row(name, ap, **sw):
+def _fake_row(name, ap, timed_steps=40, **sw):
     w = {"S2D": True, "pseudo": True, "ResVC": True, "RV": True, "PV": True, "RP": True, "PP": True, "IoU": True,
          "iou_target": "iou", "balanced_score": True}
     w.update(sw)
@@ -317,13 +321,13 @@ def _fake_row(name, ap, **sw):
             "config": f"cmfiou_ref/configs/ablations/{name}.yaml", "switches": w, "params": 123456,
             "ap": dict(zip(RA.CLASSES, ap)), "mAP": round(float(np.mean(ap)), 2),
             "ap_loose": dict(zip(RA.CLASSES, [min(100.0, 2 * v) for v in ap])), "steps": 40, "train_s": 812.0,
-            "s_per_step": 20.3, "detect_s_per_frame": 1.25, "eval": f"{name}/test/eval.json"}
+            "timed_steps": timed_steps, "s_per_step": 20.3, "detect_s_per_frame": 1.25, "eval": f"{name}/test/eval.json"}
 
 
 def test_report_writer_on_fake_results(tmp_path):
     rows = [_fake_row("a_raw_only", (12.5, 3.0, 0.0), S2D=False, pseudo=False, ResVC=False, PV=False, RP=False,
                       PP=False, IoU=False, iou_target=None, balanced_score=False),
-            _fake_row("b_resvc", (20.0, 5.5, 1.25), S2D=False, RP=False, PP=False, IoU=False, iou_target=None,
+            _fake_row("b_resvc", (20.0, 5.5, 1.25), timed_steps=25, S2D=False, RP=False, PP=False, IoU=False, iou_target=None,
                       balanced_score=False),
             _fake_row("e_iou_branch", (45.0, 20.0, 10.0)),
             _fake_row("e_iou_ciou", (46.5, 19.0, 11.0), iou_target="ciou")]
@@ -344,6 +348,8 @@ def test_report_writer_on_fake_results(tmp_path):
     assert cells[1:9] == ["", "-", "✓", "", "", "", "", ""]  # S2D, ResVC (no pseudo path), RV .. balanced score
     assert cells[9:13] == ["12.50", "3.00", "0.00", "5.17"] and cells[13:16] == ["25.00", "6.00", "0.00"]
     assert cells[16:] == ["123 k", "40", "13.5 min", "20.30", "1.25"]
+    line_b = next(ln for ln in md.splitlines() if "`b_resvc`" in ln)
+    assert "| 13.5 min (25 timed) |" in line_b  # 15 of its 40 steps ran in a session killed before its end
     assert "| CIoU |" in next(ln for ln in md.splitlines() if "`e_iou_ciou`" in ln)
     assert "16 held-out synthetic test scenes" in md and "64 synthetic scenes" in md
     img = cv2.imread(paths[2])

@@ -30,7 +30,8 @@ per table). Every command line is printed before it runs. Each subprocess runs w
 OPENBLAS_NUM_THREADS / NUMBA_NUM_THREADS = 1 unless set; --jobs J runs J variants at a time.
 
 Times (RUNS/V/state.json): the wall time of the train subprocesses this script ran for the variant
-(a session killed before its end is not counted) and of the detect subprocess (including the process
+and the iterations they ran (timed_steps: a session killed before its end is in neither, so the report's
+s / step is train_s / timed_steps), and of the detect subprocess (including the process
 start and the pictures detect writes: a CPU figure to compare variants, not a benchmark).
 """
 
@@ -254,6 +255,14 @@ def count_steps(run_dir: str) -> int:
         return 0
 
 
+def resume_iteration(run_dir: str) -> int:
+    """The iteration `train --resume` continues from: that of RUNS/V/train/checkpoint_latest.npz (0 without one)."""
+    from cmfiou_ref.train.checkpoint import load_checkpoint
+
+    path = os.path.join(run_dir, "checkpoint_latest.npz")
+    return int(load_checkpoint(path).header["iteration"]) if os.path.isfile(path) else 0
+
+
 def test_seed(seed: int) -> int:
     from cmfiou_ref.train.loop import TEST_STREAM_OFFSET
 
@@ -278,11 +287,15 @@ def run_variant(name: str, a) -> Dict[str, Any]:
             args += ["--max-points", str(a.max_points)]
         if a.max_points_mm:
             args += ["--max-points-mm", str(a.max_points_mm)]
+        start = 0
         if os.path.isfile(os.path.join(run_dir, "run.json")):
             args.append("--resume")
-            say(f"[{name}] a training run is half done in {run_dir}: resuming it")
+            start = resume_iteration(run_dir)
+            say(f"[{name}] a training run is half done in {run_dir}: resuming it at iteration {start}")
         dt = run_command(name, args, log_path)
+        # a session killed before its end is in neither sum: train_s / timed_steps stays a time per iteration
         state["train_s"] = float(state.get("train_s", 0.0)) + dt
+        state["timed_steps"] = int(state.get("timed_steps", 0)) + count_steps(run_dir) - start
         state["train_sessions"] = int(state.get("train_sessions", 0)) + 1
         _write_json(state_path, state)
         if not train_finished(run_dir, a.epochs, a.val):
@@ -330,11 +343,12 @@ def collect(name: str, a) -> Optional[Dict[str, Any]]:
     rec = describe(name)
     ap, loose = ({c: float(result.get(keys[c], 0.0)) for c in CLASSES} for keys in (AP_KEYS, LOOSE_KEYS))
     steps = count_steps(os.path.join(vdir, "train"))
-    train_s = state.get("train_s")
+    train_s, timed = state.get("train_s"), state.get("timed_steps")
     rec.update({"ap": {c: round(v, 2) for c, v in ap.items()}, "mAP": round(float(np.mean(list(ap.values()))), 2),
                 "ap_loose": {c: round(v, 2) for c, v in loose.items()},
                 "steps": steps, "train_s": None if train_s is None else round(float(train_s), 1),
-                "s_per_step": None if not train_s or not steps else round(float(train_s) / steps, 3),
+                "timed_steps": timed,
+                "s_per_step": None if not train_s or not timed else round(float(train_s) / timed, 3),
                 "detect_s_per_frame": None if not state.get("detect_s") else
                 round(float(state["detect_s"]) / max(1, int(state["test"]["test_frames"])), 3),
                 "eval": os.path.relpath(os.path.join(vdir, "test", "eval.json"), a.runs)})
@@ -384,7 +398,9 @@ def table_markdown(rows: Sequence[Mapping[str, Any]], settings: Mapping[str, Any
                      _mark(w["balanced_score"])]
             cells += [f"{r['ap'][c]:.2f}" for c in CLASSES] + [f"{r['mAP']:.2f}"]
             cells += [_fmt_num(r.get("ap_loose", {}).get(c)) for c in CLASSES] + [f"{r['params'] / 1e3:.0f} k"]
-            cells += [str(r["steps"]), _fmt_time(r["train_s"]), _fmt_num(r["s_per_step"]),
+            timed = r.get("timed_steps")
+            part = f" ({timed} timed)" if timed is not None and timed != r["steps"] else ""
+            cells += [str(r["steps"]), _fmt_time(r["train_s"]) + part, _fmt_num(r["s_per_step"]),
                       _fmt_num(r["detect_s_per_frame"])]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
@@ -392,8 +408,9 @@ def table_markdown(rows: Sequence[Mapping[str, Any]], settings: Mapping[str, Any
               "residual view-consistency (\"-\": no pseudo path); RV / PV: raw / pseudo voxel-aware RoI pooling; "
               "RP / PP: raw / pseudo point-aware pooling; IoU branch: its target metric; balanced score: "
               "cls^(1-beta) * iou^beta in NMS. Params: trainable parameters. Times: wall time on the machine in "
-              "ablations.json (train time: the train commands this script ran, process start, scene synthesis "
-              "and point pipeline included; s / step: that time per iteration; test s / frame: the detect "
+              "ablations.json (train time: the train commands this script ran to their end, process start, scene "
+              "synthesis and point pipeline included; \"(N timed)\": only N of the steps ran in those commands, "
+              "the rest in sessions killed before their end; s / step: that time per timed step; test s / frame: the detect "
               "command per frame, start-up and pictures included).", ""]
     return "\n".join(lines)
 
