@@ -331,6 +331,7 @@ def test_report_writer_on_fake_results(tmp_path):
                       balanced_score=False),
             _fake_row("e_iou_branch", (45.0, 20.0, 10.0)),
             _fake_row("e_iou_ciou", (46.5, 19.0, 11.0), iou_target="ciou")]
+    rows[-1]["ap_loose"] = {c: 0.0 for c in RA.CLASSES}
     settings = {"variants": [r["name"] for r in rows], "frames": 64, "val": 0, "epochs": 12, "batch_size": 2,
                 "test_frames": 16, "seed": 0, "test_seed": 2_000_000, "score_thresh": None, "max_points": None,
                 "max_points_mm": None, "runs": "/tmp/x", "command": "python examples/ablations/run_ablations.py"}
@@ -355,3 +356,7 @@ def test_report_writer_on_fake_results(tmp_path):
     img = cv2.imread(paths[2])
     assert img is not None and img.shape[0] == 40 + 260 * 2 and img.shape[1] >= 560
     assert (img != 255).any(axis=2).mean() > 0.02  # bars and text drawn
+    # the Car bars (BGR): standard overlaps on the left, loose on the right, where CIoU's row has none
+    orange = np.all(img == np.array(RA._COLOURS[0][::-1], np.uint8), axis=2)
+    half = img.shape[1] // 2
+    assert orange[:, :half].sum() > 200 and 200 < orange[:, half:].sum() < orange[:, :half].sum()

@@ -25,8 +25,8 @@ Then, for the variants asked for whose eval.json is of their final weights on th
 --out/ablations.json (settings, machine, per variant: switches, parameters, AP, steps, times),
 ablations.md (one table per paper table, a row per variant: 3D AP R40 moderate Car (0.7) / Pedestrian
 (0.5) / Cyclist (0.5), their mean, the parameter count, training steps, training time and s / step, test
-s / frame) and ablations.png (grouped bars, one panel
-per table). Every command line is printed before it runs. Each subprocess runs with
+s / frame) and ablations.png (grouped bars, a row of panels per table, standard and loose overlaps
+side by side). Every command line is printed before it runs. Each subprocess runs with
 OPENBLAS_NUM_THREADS / NUMBA_NUM_THREADS = 1 unless set; --jobs J runs J variants at a time.
 
 Times (RUNS/V/state.json): the wall time of the train subprocesses this script ran for the variant
@@ -433,51 +433,70 @@ def shown_tables(rows: Sequence[Mapping[str, Any]]):
 _COLOURS = [(230, 110, 40), (60, 160, 60), (60, 60, 200), (120, 120, 120)]  # RGB: Car, Ped, Cyc, mAP
 
 
+# the plot's columns: the record's AP dict and the overlaps it is at
+PLOT_METRICS = (("ap", "standard overlaps"), ("ap_loose", "loose overlaps"))
+
+
+def _bar_values(r: Mapping[str, Any], key: str) -> List[float]:
+    """[Car, Pedestrian, Cyclist, mAP] of record r's AP dict `key` (zeros where r has none)."""
+    ap = r.get(key) or {}
+    vals = [float(ap.get(c, 0.0)) for c in CLASSES]
+    return vals + [float(np.mean(vals))]
+
+
+def _y_max(values: Sequence[float]) -> float:
+    top = max(list(values) + [0.0])
+    step = 20.0 if top > 50.0 else (10.0 if top > 10.0 else 2.0)
+    return float(min(100.0, max(step, step * math.ceil(top / step - 1e-9))))
+
+
 def plot_png(path: str, rows: Sequence[Mapping[str, Any]], panel_h: int = 260, group_w: int = 96) -> None:
-    """ablations.png: one panel per table of TABLES present in `rows`, a group of four bars per variant
-    (Car, Pedestrian, Cyclist AP and mAP), the variant name under it; OpenCV drawing (no plotting library)."""
+    """ablations.png: a row of panels per table of TABLES present in `rows`, a column per PLOT_METRICS entry
+    (AP at the standard overlaps, then at the loose ones: at this scale the first stays near 0 long after
+    the second ranks the variants), a group of four bars per variant (Car, Pedestrian, Cyclist AP and their
+    mean), the variant name under it; each column its own y scale; OpenCV drawing (no plotting library)."""
     import cv2
 
     from cmfiou_ref.viz import save_png
 
     tables = shown_tables(rows)
     n_groups = max([len(rs) for _, rs in tables] + [1])
-    W = max(560, 60 + group_w * n_groups + 20)  # the legend and the titles fit
-    H = 40 + panel_h * max(1, len(tables))
+    PW = max(300, 60 + group_w * n_groups + 20)  # one panel; the legend fits two
+    W, H = PW * len(PLOT_METRICS), 40 + panel_h * max(1, len(tables))
     img = np.full((H, W, 3), 255, np.uint8)
     font = cv2.FONT_HERSHEY_SIMPLEX
-    top = max([max(list(r["ap"].values()) + [r["mAP"]]) for r in rows] + [0.0])
-    step = 20.0 if top > 50.0 else (10.0 if top > 10.0 else 2.0)
-    ymax = float(min(100.0, max(step, step * math.ceil(top / step - 1e-9))))
-    for i, name in enumerate(list(CLASSES) + ["mAP"]):  # legend
+    for i, name in enumerate(list(CLASSES) + ["mean"]):  # legend
         lx = 60 + 110 * i
         cv2.rectangle(img, (lx, 12), (lx + 14, 24), _COLOURS[i], -1)
         cv2.putText(img, name, (lx + 18, 23), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-    for p, (t, rs) in enumerate(tables):
-        oy = 40 + p * panel_h
-        x0, y0, x1, y1 = 50, oy + 22, W - 20, oy + panel_h - 40
-        cv2.putText(img, f"{t['title']} (AP 3D R40 mod.)", (x0, oy + 14), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), 1)
-        for k in range(6):
-            v = ymax * k / 5
-            yy = int(round(y1 - k / 5 * (y1 - y0)))
-            cv2.line(img, (x0 - 3, yy), (x0, yy), (0, 0, 0), 1)
-            if 0 < k < 5:
-                cv2.line(img, (x0 + 1, yy), (x1 - 1, yy), (225, 225, 225), 1)
-            cv2.putText(img, f"{v:g}", (x0 - 34, yy + 4), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-        bw = (group_w - 16) // 4
-        for g, r in enumerate(rs):
-            gx = x0 + 8 + g * group_w
-            vals = [r["ap"][c] for c in CLASSES] + [r["mAP"]]
-            for b, v in enumerate(vals):
-                h = int(round(min(float(v), ymax) / ymax * (y1 - y0)))
-                bx = gx + b * bw
-                if h > 0:
-                    cv2.rectangle(img, (bx, y1 - h), (bx + bw - 2, y1 - 1), _COLOURS[b], -1)
-            label = r["name"] if len(r["name"]) <= 13 else r["name"][:12] + "."
-            cv2.putText(img, label, (gx - 2, y1 + 14), font, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
-            cv2.putText(img, f"mAP {r['mAP']:.1f}", (gx + 2 * bw - 22, y1 + 28), font, 0.33, (90, 90, 90), 1,
+    for m, (key, overlaps) in enumerate(PLOT_METRICS):
+        ymax = _y_max([v for r in rows for v in _bar_values(r, key)])
+        for p, (t, rs) in enumerate(tables):
+            ox, oy = m * PW, 40 + p * panel_h
+            x0, y0, x1, y1 = ox + 50, oy + 22, ox + PW - 20, oy + panel_h - 40
+            cv2.putText(img, f"{t['title']}: AP 3D R40 mod., {overlaps}", (x0, oy + 14), font, 0.36, (0, 0, 0), 1,
                         cv2.LINE_AA)
+            cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), 1)
+            for k in range(6):
+                v = ymax * k / 5
+                yy = int(round(y1 - k / 5 * (y1 - y0)))
+                cv2.line(img, (x0 - 3, yy), (x0, yy), (0, 0, 0), 1)
+                if 0 < k < 5:
+                    cv2.line(img, (x0 + 1, yy), (x1 - 1, yy), (225, 225, 225), 1)
+                cv2.putText(img, f"{v:g}", (x0 - 34, yy + 4), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+            bw = (group_w - 16) // 4
+            for g, r in enumerate(rs):
+                gx = x0 + 8 + g * group_w
+                vals = _bar_values(r, key)
+                for b, v in enumerate(vals):
+                    h = int(round(min(v, ymax) / ymax * (y1 - y0)))
+                    bx = gx + b * bw
+                    if h > 0:
+                        cv2.rectangle(img, (bx, y1 - h), (bx + bw - 2, y1 - 1), _COLOURS[b], -1)
+                label = r["name"] if len(r["name"]) <= 13 else r["name"][:12] + "."
+                cv2.putText(img, label, (gx - 2, y1 + 14), font, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
+                cv2.putText(img, f"mean {vals[-1]:.1f}", (gx + 2 * bw - 26, y1 + 28), font, 0.33, (90, 90, 90), 1,
+                            cv2.LINE_AA)
     save_png(path, img)
 
 
