@@ -332,13 +332,13 @@ def test_report_writer_on_fake_results(tmp_path):
             _fake_row("e_iou_branch", (45.0, 20.0, 10.0)),
             _fake_row("e_iou_ciou", (46.5, 19.0, 11.0), iou_target="ciou")]
     rows[-1]["ap_loose"] = {c: 0.0 for c in RA.CLASSES}
-    settings = {"variants": [r["name"] for r in rows], "frames": 64, "val": 0, "epochs": 12, "batch_size": 2,
+    settings = {"variants": [r["name"] for r in rows] + ["e_iou_giou"], "frames": 64, "val": 0, "epochs": 12, "batch_size": 2,
                 "test_frames": 16, "seed": 0, "test_seed": 2_000_000, "score_thresh": None, "max_points": None,
                 "max_points_mm": None, "runs": "/tmp/x", "command": "python examples/ablations/run_ablations.py"}
     paths = RA.write_report(rows, settings, str(tmp_path))
     assert [os.path.basename(p) for p in paths] == ["ablations.json", "ablations.md", "ablations.png"]
     doc = json.load(open(paths[0]))
-    assert doc["format"] == RA.FORMAT and [v["name"] for v in doc["variants"]] == settings["variants"]
+    assert doc["format"] == RA.FORMAT and [v["name"] for v in doc["variants"]] == settings["variants"][:-1]
     assert doc["settings"]["frames"] == 64 and "cpu" in doc["machine"]
     md = open(paths[1], encoding="utf-8").read()
     # the chain table (a, b, e) and the IoU-target table (e, CIoU); the backbone / pooling tables would hold
@@ -353,6 +353,7 @@ def test_report_writer_on_fake_results(tmp_path):
     assert "| 13.5 min (25 timed) |" in line_b  # 15 of its 40 steps ran in a session killed before its end
     assert "| CIoU |" in next(ln for ln in md.splitlines() if "`e_iou_ciou`" in ln)
     assert "16 held-out synthetic test scenes" in md and "64 synthetic scenes" in md
+    assert "Not in this report (asked for, no evaluation of their final weights yet" in md and "`e_iou_giou`." in md
     img = cv2.imread(paths[2])
     assert img is not None and img.shape[0] == 40 + 260 * 2 and img.shape[1] >= 560
     assert (img != 255).any(axis=2).mean() > 0.02  # bars and text drawn

@@ -384,6 +384,10 @@ def table_markdown(rows: Sequence[Mapping[str, Any]], settings: Mapping[str, Any
              f"Training: {s['frames']} synthetic scenes (stream {s['seed']}), {s['epochs']} epoch(s), batch size "
              f"{s['batch_size']}, the same for every variant. Regenerate: `{s['command']}` "
              "(examples/ablations/README.md).", ""]
+    absent = [n for n in s.get("variants", []) if n not in {r["name"] for r in rows}]
+    if absent:
+        lines[-1:] = [f"Not in this report (asked for, no evaluation of their final weights yet: the command "
+                      f"resumes them): {', '.join(f'`{n}`' for n in absent)}.", ""]
     head = ["variant", "S2D", "ResVC", "RV", "PV", "RP", "PP", "IoU branch", "balanced score", "Car", "Ped.", "Cyc.",
             "mAP", "Car 0.5", "Ped. 0.25", "Cyc. 0.25", "params", "steps", "train time", "s / step", "test s / frame"]
     for t, present in shown_tables(rows):
