@@ -321,18 +321,20 @@ def _fake_row(name, ap, timed_steps=40, **sw):
             "config": f"cmfiou_ref/configs/ablations/{name}.yaml", "switches": w, "params": 123456,
             "ap": dict(zip(RA.CLASSES, ap)), "mAP": round(float(np.mean(ap)), 2),
             "ap_loose": dict(zip(RA.CLASSES, [min(100.0, 2 * v) for v in ap])), "steps": 40, "train_s": 812.0,
-            "timed_steps": timed_steps, "s_per_step": 20.3, "detect_s_per_frame": 1.25, "eval": f"{name}/test/eval.json"}
+            "timed_steps": timed_steps, "s_per_step": 20.3, "detect_s_per_frame": 1.25,
+            "eval": f"{name}/test/eval.json"}
 
 
 def test_report_writer_on_fake_results(tmp_path):
     rows = [_fake_row("a_raw_only", (12.5, 3.0, 0.0), S2D=False, pseudo=False, ResVC=False, PV=False, RP=False,
                       PP=False, IoU=False, iou_target=None, balanced_score=False),
-            _fake_row("b_resvc", (20.0, 5.5, 1.25), timed_steps=25, S2D=False, RP=False, PP=False, IoU=False, iou_target=None,
-                      balanced_score=False),
+            _fake_row("b_resvc", (20.0, 5.5, 1.25), timed_steps=25, S2D=False, RP=False, PP=False, IoU=False,
+                      iou_target=None, balanced_score=False),
             _fake_row("e_iou_branch", (45.0, 20.0, 10.0)),
             _fake_row("e_iou_ciou", (46.5, 19.0, 11.0), iou_target="ciou")]
     rows[-1]["ap_loose"] = {c: 0.0 for c in RA.CLASSES}
-    settings = {"variants": [r["name"] for r in rows] + ["e_iou_giou"], "frames": 64, "val": 0, "epochs": 12, "batch_size": 2,
+    settings = {"variants": [r["name"] for r in rows] + ["e_iou_giou"], "frames": 64, "val": 0, "epochs": 12,
+                "batch_size": 2,
                 "test_frames": 16, "seed": 0, "test_seed": 2_000_000, "score_thresh": None, "max_points": None,
                 "max_points_mm": None, "runs": "/tmp/x", "command": "python examples/ablations/run_ablations.py"}
     paths = RA.write_report(rows, settings, str(tmp_path))

@@ -342,7 +342,7 @@ def collect(name: str, a) -> Optional[Dict[str, Any]]:
         return None
     rec = describe(name)
     ap, loose = ({c: float(result.get(keys[c], 0.0)) for c in CLASSES} for keys in (AP_KEYS, LOOSE_KEYS))
-    steps = count_steps(os.path.join(vdir, "train"))
+    steps = count_steps(run_dir)
     train_s, timed = state.get("train_s"), state.get("timed_steps")
     rec.update({"ap": {c: round(v, 2) for c, v in ap.items()}, "mAP": round(float(np.mean(list(ap.values()))), 2),
                 "ap_loose": {c: round(v, 2) for c, v in loose.items()},
@@ -414,8 +414,8 @@ def table_markdown(rows: Sequence[Mapping[str, Any]], settings: Mapping[str, Any
               "cls^(1-beta) * iou^beta in NMS. Params: trainable parameters. Times: wall time on the machine in "
               "ablations.json (train time: the train commands this script ran to their end, process start, scene "
               "synthesis and point pipeline included; \"(N timed)\": only N of the steps ran in those commands, "
-              "the rest in sessions killed before their end; s / step: that time per timed step; test s / frame: the detect "
-              "command per frame, start-up and pictures included).", ""]
+              "the rest in sessions killed before their end; s / step: that time per timed step; test s / frame: "
+              "the detect command per frame, start-up and pictures included).", ""]
     return "\n".join(lines)
 
 
